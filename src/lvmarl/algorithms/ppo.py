@@ -1,0 +1,103 @@
+"""The PPO actor step (REFERENCE.md §3): the clipped surrogate with the previous agents' weight
+outside the min, a masked-mean entropy bonus, Adam with a global grad-norm clip, ``ppo_epochs``
+passes over the batch in ``num_minibatches`` shuffled minibatches."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from lvmarl.algorithms.types import ActorBatch, masked_mean, masked_variance
+
+# (params, obs [B, D], action_mask [B, A]) -> distribution over [B] samples
+PolicyApply = Callable[[Any, jax.Array, jax.Array], Any]
+
+
+def ppo_loss(
+    params: Any,
+    apply: PolicyApply,
+    batch: ActorBatch,
+    weight: jax.Array,
+    clip: float,
+    entropy_coef: float,
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """L = −Σ act·w·min(r Â, clip(r, 1±ε) Â)/Σ act − c_ent·H̄.  weight: [B]."""
+    dist = apply(params, batch.obs, batch.action_mask)
+    log_prob = dist.log_prob(batch.actions)
+    log_ratio = log_prob - batch.old_log_prob
+    ratio = jnp.exp(log_ratio)
+    unclipped = ratio * batch.advantage
+    clipped = jnp.clip(ratio, 1.0 - clip, 1.0 + clip) * batch.advantage
+    policy_loss = -masked_mean(weight * jnp.minimum(unclipped, clipped), batch.active)
+    entropy = masked_mean(dist.entropy(), batch.active)
+    metrics = {
+        "policy_loss": policy_loss,
+        "entropy": entropy,
+        "clip_fraction": masked_mean((jnp.abs(ratio - 1.0) > clip).astype(jnp.float32), batch.active),
+        # the low-variance estimator of KL(old ‖ new): E[(r − 1) − log r]
+        "approx_kl": masked_mean(ratio - 1.0 - log_ratio, batch.active),
+    }
+    return policy_loss - entropy_coef * entropy, metrics
+
+
+def make_optimizer(max_grad_norm: float, adam_eps: float) -> optax.GradientTransformation:
+    """Global-norm clip then Adam's scaling; the (possibly decayed) learning rate is applied by
+    the caller, so one optimizer state serves any schedule."""
+    return optax.chain(optax.clip_by_global_norm(max_grad_norm), optax.scale_by_adam(eps=adam_eps))
+
+
+def apply_updates(params: Any, updates: Any, learning_rate: jax.Array) -> Any:
+    return jax.tree.map(lambda p, u: p - learning_rate * u, params, updates)
+
+
+def minibatch_indices(key: jax.Array, batch_size: int, num_minibatches: int) -> jax.Array:
+    """A fresh shuffle split into minibatches: [num_minibatches, batch_size // num_minibatches]."""
+    if num_minibatches == 1:
+        return jnp.arange(batch_size)[None]
+    order = jax.random.permutation(key, batch_size)
+    return order.reshape(num_minibatches, batch_size // num_minibatches)
+
+
+def make_ppo_step(
+    apply: PolicyApply,
+    optimizer: optax.GradientTransformation,
+    *,
+    clip: float,
+    entropy_coef: float,
+    epochs: int,
+    num_minibatches: int,
+):
+    """Build the per-agent PPO step (an ``ActorStep``).
+
+    Metrics are averaged over the epoch×minibatch updates; ``adv_variance`` is the variance of
+    ``weight · Â`` over the active samples of each minibatch (REFERENCE.md §8).
+    """
+    def step(params, opt_state, batch: ActorBatch, weight: jax.Array, key: jax.Array, lr):
+        batch_size = batch.advantage.shape[0]
+
+        def one_minibatch(carry, index):
+            params, opt_state = carry
+            mb = jax.tree.map(lambda x: x[index], batch)
+            mb_weight = weight[index]
+            grad_fn = jax.value_and_grad(ppo_loss, has_aux=True)
+            (_, metrics), grads = grad_fn(params, apply, mb, mb_weight, clip, entropy_coef)
+            updates, opt_state = optimizer.update(grads, opt_state, params)
+            params = apply_updates(params, updates, lr)
+            metrics["grad_norm"] = optax.global_norm(grads)
+            metrics["adv_variance"] = masked_variance(mb_weight * mb.advantage, mb.active)
+            return (params, opt_state), metrics
+
+        def one_epoch(carry, epoch_key):
+            indices = minibatch_indices(epoch_key, batch_size, num_minibatches)
+            return jax.lax.scan(one_minibatch, carry, indices)
+
+        (params, opt_state), metrics = jax.lax.scan(
+            one_epoch, (params, opt_state), jax.random.split(key, epochs)
+        )
+        return params, opt_state, jax.tree.map(jnp.mean, metrics)
+
+    return step

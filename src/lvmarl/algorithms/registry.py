@@ -1,0 +1,41 @@
+"""The algorithms as combinations of orthogonal choices (REFERENCE.md §1).
+
+clip_happo differs from happo in exactly one field: ``weight="clipped"`` instead of ``"raw"``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+UpdateScheme = Literal["sequential", "simultaneous"]
+TrustRegion = Literal["ppo", "trpo"]
+WeightKind = Literal["none", "raw", "clipped"]
+CriticKind = Literal["centralized", "local"]
+
+
+@dataclass(frozen=True)
+class AlgorithmSpec:
+    """update: agents updated one after another (with the factor) or all at once.
+    trust_region: PPO's clipped surrogate with Adam, or a TRPO step (KL-constrained).
+    weight: what multiplies agent m's surrogate, given the ratio product M of the agents
+        updated before it: 1, M, or min(M, 1) (``weights.previous_agents_weight``).
+    critic: one V on the global state, or one V per agent on its own observation.
+    share_actor: one actor parameter set for all agents.
+    """
+
+    update: UpdateScheme
+    trust_region: TrustRegion
+    weight: WeightKind
+    critic: CriticKind
+    share_actor: bool
+
+
+ALGORITHMS: dict[str, AlgorithmSpec] = {
+    "happo": AlgorithmSpec("sequential", "ppo", "raw", "centralized", False),
+    "clip_happo": AlgorithmSpec("sequential", "ppo", "clipped", "centralized", False),
+    "hatrpo": AlgorithmSpec("sequential", "trpo", "raw", "centralized", False),
+    "clip_hatrpo": AlgorithmSpec("sequential", "trpo", "clipped", "centralized", False),
+    "mappo": AlgorithmSpec("simultaneous", "ppo", "none", "centralized", True),
+    "ippo": AlgorithmSpec("simultaneous", "ppo", "none", "local", False),
+}

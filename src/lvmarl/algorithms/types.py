@@ -1,0 +1,47 @@
+"""Data passed between the update schemes and the per-agent trust-region steps."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+
+
+class ActorBatch(NamedTuple):
+    """One agent's (or one shared policy's) training samples, B of them.
+
+    obs: [B, D_obs]; action_mask: [B, A]; actions: [B, A]; old_log_prob: [B] (joint over
+    action dimensions, under the rollout policy); advantage: [B] (normalized); active: [B].
+    """
+
+    obs: jax.Array
+    action_mask: jax.Array
+    actions: jax.Array
+    old_log_prob: jax.Array
+    advantage: jax.Array
+    active: jax.Array
+
+
+# (params, opt_state, batch, weight [B], key, learning_rate []) ->
+#     (params, opt_state, metrics: dict of scalars)
+ActorStep = Callable[
+    [Any, Any, ActorBatch, jax.Array, jax.Array, jax.Array],
+    tuple[Any, Any, dict[str, jax.Array]],
+]
+
+
+def masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
+    return (x * mask).sum() / jax.numpy.maximum(mask.sum(), 1.0)
+
+
+def masked_variance(x: jax.Array, mask: jax.Array) -> jax.Array:
+    mean = masked_mean(x, mask)
+    return masked_mean((x - mean) ** 2, mask)
+
+
+def normalize_advantages(advantage: jax.Array, active: jax.Array, eps: float = 1e-5) -> jax.Array:
+    """(A − mean) / (std + eps) over active samples; advantage, active: [B]."""
+    mean = masked_mean(advantage, active)
+    std = jax.numpy.sqrt(masked_variance(advantage, active))
+    return (advantage - mean) / (std + eps)

@@ -1,0 +1,150 @@
+"""Adapt any environment with the jaxmarl ``MultiAgentEnv`` API to the trainer's ``Task``.
+
+The adapter owns the time limit (so a time-limit end is a truncation, never a termination),
+sums the agents' rewards into the team reward, pads observations and actions to the widest
+agent, and resets automatically while keeping the true final observation.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from lvmarl.envs.base import Observation, StepResult
+
+
+class AdapterState(NamedTuple):
+    env_state: Any
+    step: jax.Array  # [] int32, steps taken in the current episode
+    episode_return: jax.Array  # [] float32, team return so far
+
+
+def _space_size(space: Any, discrete: bool) -> int:
+    if discrete:
+        return int(space.n)
+    return int(np.prod(space.shape))
+
+
+def concat_observations(obs: jax.Array, dims: tuple[int, ...]) -> jax.Array:
+    """The default global state: every agent's unpadded observation, concatenated."""
+    return jnp.concatenate([obs[i, :d] for i, d in enumerate(dims)])
+
+
+class JaxMarlTask:
+    """A ``Task`` over a jaxmarl environment.
+
+    env: a jaxmarl MultiAgentEnv whose own time limit is not shorter than ``episode_length``.
+    global_state_fn: (env_state, padded obs [N, D]) -> [D_state]; default concatenates the
+        agents' observations.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        env: Any,
+        episode_length: int,
+        discrete: bool,
+        global_state_fn: Callable[[Any, jax.Array], jax.Array] | None = None,
+    ):
+        self.name = name
+        self.env = env
+        self.episode_length = int(episode_length)
+        self.discrete = discrete
+        self.agent_names = tuple(env.agents)
+        self.num_agents = len(self.agent_names)
+        self.agent_obs_dims = tuple(
+            int(np.prod(env.observation_space(a).shape)) for a in self.agent_names
+        )
+        self.agent_action_sizes = tuple(
+            _space_size(env.action_space(a), discrete) for a in self.agent_names
+        )
+        self.obs_dim = max(self.agent_obs_dims)
+        self.action_dim = max(self.agent_action_sizes)
+        mask = np.zeros((self.num_agents, self.action_dim), np.float32)
+        for i, size in enumerate(self.agent_action_sizes):
+            mask[i, :size] = 1.0
+        self.agent_action_mask = mask
+        if global_state_fn is None:
+            dims = self.agent_obs_dims
+            global_state_fn = lambda _state, obs: concat_observations(obs, dims)
+        self._global_state_fn = global_state_fn
+        self.state_dim = int(sum(self.agent_obs_dims))
+        probe_key = jax.random.PRNGKey(0)
+        probe = jax.eval_shape(lambda k: self.reset(k)[1], probe_key)
+        self.state_dim = int(probe.global_state.shape[-1])
+
+    def _observe(self, env_state: Any, obs_dict: dict[str, jax.Array]) -> Observation:
+        obs = jnp.stack(
+            [
+                jnp.pad(obs_dict[a].reshape(-1), (0, self.obs_dim - d))
+                for a, d in zip(self.agent_names, self.agent_obs_dims, strict=True)
+            ]
+        ).astype(jnp.float32)
+        action_mask = jnp.asarray(self.agent_action_mask)
+        if self.discrete and hasattr(self.env, "get_avail_actions"):
+            try:
+                avail = self.env.get_avail_actions(env_state)
+            except NotImplementedError:
+                avail = None
+            if avail is not None:
+                rows = [
+                    jnp.pad(jnp.asarray(avail[a], jnp.float32), (0, self.action_dim - n))
+                    for a, n in zip(self.agent_names, self.agent_action_sizes, strict=True)
+                ]
+                action_mask = action_mask * jnp.stack(rows)
+        return Observation(
+            obs=obs,
+            global_state=self._global_state_fn(env_state, obs).astype(jnp.float32),
+            action_mask=action_mask,
+            active=jnp.ones((self.num_agents,), jnp.float32),
+        )
+
+    def _env_actions(self, actions: jax.Array) -> dict[str, jax.Array]:
+        if self.discrete:
+            return {a: actions[i, 0].astype(jnp.int32) for i, a in enumerate(self.agent_names)}
+        return {
+            a: actions[i, :n]
+            for i, (a, n) in enumerate(zip(self.agent_names, self.agent_action_sizes, strict=True))
+        }
+
+    def reset(self, key: jax.Array) -> tuple[AdapterState, Observation]:
+        obs_dict, env_state = self.env.reset(key)
+        state = AdapterState(env_state, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.float32))
+        return state, self._observe(env_state, obs_dict)
+
+    def step(
+        self, key: jax.Array, state: AdapterState, actions: jax.Array
+    ) -> tuple[AdapterState, StepResult]:
+        """actions: [N, A] (padded; discrete actions as a float index in column 0)."""
+        key_step, key_reset = jax.random.split(key)
+        obs_dict, env_state, rewards, dones, _ = self.env.step_env(
+            key_step, state.env_state, self._env_actions(actions)
+        )
+        reward = sum(rewards[a] for a in self.agent_names).astype(jnp.float32)
+        step = state.step + 1
+        terminated = jnp.asarray(dones["__all__"], bool)
+        truncated = (step >= self.episode_length) & ~terminated
+        done = terminated | truncated
+        episode_return = state.episode_return + reward
+        final_observation = self._observe(env_state, obs_dict)
+
+        reset_state, reset_observation = self.reset(key_reset)
+        continuing = AdapterState(env_state, step, episode_return)
+        next_state = jax.tree.map(
+            lambda fresh, old: jnp.where(done, fresh, old), reset_state, continuing
+        )
+        next_observation = jax.tree.map(
+            lambda fresh, old: jnp.where(done, fresh, old), reset_observation, final_observation
+        )
+        return next_state, StepResult(
+            observation=next_observation,
+            final_observation=final_observation,
+            reward=reward,
+            terminated=terminated,
+            truncated=truncated,
+            episode_return=episode_return,
+        )

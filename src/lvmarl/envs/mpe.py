@@ -1,0 +1,36 @@
+"""The MPE tasks of the paper, through jaxmarl (REFERENCE.md §9): 25-step episodes ended by
+truncation, the team reward is the sum of all agents' rewards, the critic sees every agent's
+observation."""
+
+from __future__ import annotations
+
+from jaxmarl.environments.mpe import (
+    SimpleReferenceMPE,
+    SimpleSpeakerListenerMPE,
+    SimpleSpreadMPE,
+)
+from jaxmarl.environments.mpe.default_params import CONTINUOUS_ACT, DISCRETE_ACT
+
+from lvmarl.envs.jaxmarl_adapter import JaxMarlTask
+
+MPE_EPISODE_LENGTH = 25
+
+_SCENARIOS = {
+    "simple_spread": SimpleSpreadMPE,
+    "simple_reference": SimpleReferenceMPE,
+    "simple_speaker_listener": SimpleSpeakerListenerMPE,
+}
+
+
+def make_mpe(scenario: str, action_space: str = "continuous", episode_length: int | None = None):
+    """An MPE scenario as a ``Task``; ``action_space`` is "continuous" or "discrete"."""
+    length = episode_length or MPE_EPISODE_LENGTH
+    env = _SCENARIOS[scenario](
+        action_type=CONTINUOUS_ACT if action_space == "continuous" else DISCRETE_ACT,
+        # The adapter owns the time limit; the env's own limit must never come first.
+        max_steps=length + 1,
+    )
+    return JaxMarlTask(f"mpe/{scenario}", env, length, discrete=action_space == "discrete")
+
+
+SCENARIOS = tuple(_SCENARIOS)
