@@ -197,4 +197,3 @@ def describe(cls: type) -> list[tuple[str, str, str]]:
     for f in dataclasses.fields(cls):
         rows.append((f.name, repr(f.default), f.metadata.get("help", "")))
     return rows
-

@@ -37,7 +37,9 @@ def ppo_loss(
     metrics = {
         "policy_loss": policy_loss,
         "entropy": entropy,
-        "clip_fraction": masked_mean((jnp.abs(ratio - 1.0) > clip).astype(jnp.float32), batch.active),
+        "clip_fraction": masked_mean(
+            (jnp.abs(ratio - 1.0) > clip).astype(jnp.float32), batch.active
+        ),
         # the low-variance estimator of KL(old ‖ new): E[(r − 1) − log r]
         "approx_kl": masked_mean(ratio - 1.0 - log_ratio, batch.active),
     }
@@ -76,6 +78,7 @@ def make_ppo_step(
     Metrics are averaged over the epoch×minibatch updates; ``adv_variance`` is the variance of
     ``weight · Â`` over the active samples of each minibatch (REFERENCE.md §8).
     """
+
     def step(params, opt_state, batch: ActorBatch, weight: jax.Array, key: jax.Array, lr):
         batch_size = batch.advantage.shape[0]
 

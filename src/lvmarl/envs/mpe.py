@@ -22,8 +22,11 @@ _SCENARIOS = {
 }
 
 
-def make_mpe(scenario: str, action_space: str = "continuous", episode_length: int | None = None):
-    """An MPE scenario as a ``Task``; ``action_space`` is "continuous" or "discrete"."""
+def make_mpe(scenario: str, action_space: str = "default", episode_length: int | None = None):
+    """An MPE scenario as a ``Task``; ``action_space`` is "continuous" (the default) or
+    "discrete"."""
+    if action_space == "default":
+        action_space = "continuous"
     length = episode_length or MPE_EPISODE_LENGTH
     env = _SCENARIOS[scenario](
         action_type=CONTINUOUS_ACT if action_space == "continuous" else DISCRETE_ACT,

@@ -17,6 +17,8 @@ from typing import Any
 from lvmarl.envs.base import Task
 
 _REGISTRY: dict[str, Callable[..., Task]] = {}
+# "prefix/<param>" -> factory(suffix, **options), for parameterized families like majority/8.
+_FAMILIES: dict[str, Callable[..., Task]] = {}
 
 
 def register(name: str, factory: Callable[..., Task]) -> None:
@@ -25,17 +27,39 @@ def register(name: str, factory: Callable[..., Task]) -> None:
     _REGISTRY[name] = factory
 
 
+def register_family(pattern: str, factory: Callable[..., Task]) -> None:
+    """Register ``prefix/<param>`` names; ``factory(param_text, **options)`` builds one."""
+    _FAMILIES[pattern] = factory
+
+
 def available() -> tuple[str, ...]:
     _register_builtin()
-    return tuple(sorted(_REGISTRY))
+    return tuple(sorted(_REGISTRY)) + tuple(sorted(_FAMILIES))
+
+
+def is_known(name: str) -> bool:
+    _register_builtin()
+    return name in _REGISTRY or _family(name) is not None
+
+
+def _family(name: str) -> tuple[Callable[..., Task], str] | None:
+    for pattern, factory in _FAMILIES.items():
+        prefix = pattern.split("<", 1)[0]
+        if name.startswith(prefix) and len(name) > len(prefix):
+            return factory, name[len(prefix) :]
+    return None
 
 
 def make(name: str, **options: Any) -> Task:
     """Build the task ``name``; an unknown name raises ValueError listing the valid ones."""
     _register_builtin()
-    if name not in _REGISTRY:
+    if name in _REGISTRY:
+        return _REGISTRY[name](**options)
+    family = _family(name)
+    if family is None:
         raise ValueError(f"unknown env {name!r}; valid choices: {', '.join(available())}")
-    return _REGISTRY[name](**options)
+    factory, suffix = family
+    return factory(suffix, **options)
 
 
 _BUILTIN_DONE = False
@@ -53,3 +77,12 @@ def _register_builtin() -> None:
             f"mpe/{scenario}",
             lambda scenario=scenario, **options: mpe.make_mpe(scenario, **options),
         )
+    register_family("majority/<2N>", _majority_factory)
+
+
+def _majority_factory(suffix: str, **options: Any) -> Task:
+    from lvmarl.envs import majority
+
+    if not suffix.isdigit() or int(suffix) < 2 or int(suffix) % 2:
+        raise ValueError(f"unknown env 'majority/{suffix}'; the agent count must be even and >= 2")
+    return majority.make_majority(int(suffix), **options)

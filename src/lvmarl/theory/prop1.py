@@ -82,9 +82,10 @@ class Prop1Result(NamedTuple):
 
 
 class Construction(NamedTuple):
-    """One sequential pass; arrays [2N]: new probability of action 1 and R^{1:m-1} at all ones."""
+    """One sequential pass, arrays [2N]: new probabilities of actions 1 and 0, R^{1:m-1} at 1s."""
 
     probability: np.ndarray
+    complement: np.ndarray
     ratio: np.ndarray
 
 
@@ -92,22 +93,37 @@ def surrogate_maximiser(w: np.ndarray | float, old: np.ndarray | float, C: float
     """argmax_p of p / old * w - C KL(old || p) over p in (0, 1), elementwise.
 
     w: weighted advantage R * A of the sampled action, any shape; old: its old probability,
-    broadcastable to w. Returns the unique root in (0, 1) of -w p^2 + (w - C old) p + C old^2.
+    broadcastable to w. Returns the root in (0, 1) of -w p^2 + (w - C old) p + C old^2: for
+    w > 0 the other root is negative, for w < 0 it exceeds 1, so the larger root is taken when
+    w > 0 and the smaller when w < 0. A root within rounding of 1 comes back as 1.0; see
+    `surrogate_update` for the complementary probability at full precision.
     """
     w, old = np.broadcast_arrays(np.asarray(w, dtype=np.float64), np.asarray(old, np.float64))
     c = C * old
     # w p^2 + b p + c0 = 0 with b = c - w, c0 = -c old; the roots are q / w and c0 / q with
-    # q = -(b + sign(b) sqrt(disc)) / 2, a form that never subtracts nearly equal numbers.
+    # q = -(b + sign(b) sqrt(disc)), a form that never subtracts nearly equal numbers.
     b = c - w
     c0 = -c * old
     disc = np.maximum(b * b - 4.0 * w * c0, 0.0)
     q = -0.5 * (b + np.where(b >= 0.0, 1.0, -1.0) * np.sqrt(disc))
     with np.errstate(divide="ignore", invalid="ignore"):
-        root_a = np.where(w != 0.0, q / w, np.nan)
-        root_b = np.where(q != 0.0, c0 / q, np.nan)
-    inside_a = (root_a > 0.0) & (root_a < 1.0)
+        root_a = q / w
+        root_b = c0 / q
+    pick = np.where(w > 0.0, np.fmax(root_a, root_b), np.fmin(root_a, root_b))
     # w = 0 leaves only the KL term, maximised at the old probability.
-    return np.where(w == 0.0, old, np.where(inside_a, root_a, root_b))
+    return np.where(w == 0.0, old, pick)
+
+
+def surrogate_update(w: float, old: float, C: float) -> tuple[float, float]:
+    """New probabilities (sampled action, other action) of a two-action policy, both accurate.
+
+    The other action's probability u = 1 - p maximises the same surrogate written in u, which
+    is `surrogate_maximiser` with weight -w (1 - old) / old and old probability 1 - old, so a p
+    that rounds to 1 still has a positive, correctly rounded complement.
+    """
+    p = float(surrogate_maximiser(w, old, C))
+    u = float(surrogate_maximiser(-w * (1.0 - old) / old, 1.0 - old, C))
+    return p, u
 
 
 def event_probability(agents: int) -> float:
@@ -119,26 +135,30 @@ def event_probability(agents: int) -> float:
 def sequential_update(agents: int, C: float, advantage_on_event: float, clip: bool) -> Construction:
     """The proof's pass over agents 1..2N on the sampled joint action (all ones, A > 0).
 
-    Returns per position m the maximiser p_m of L^m and R^{1:m-1} = prod_{k<m} p_k / (1/2).
+    Returns per position m the maximiser p_m of L^m, 1 - p_m, and
+    R^{1:m-1} = prod_{k<m} p_k / (1/2).
     """
-    probability = np.empty(agents)
-    ratio = np.empty(agents)
+    probability, complement, ratio = np.empty(agents), np.empty(agents), np.empty(agents)
     running = 1.0
     for m in range(agents):
         ratio[m] = running
         weight = min(running, 1.0) if clip else running
-        probability[m] = surrogate_maximiser(weight * advantage_on_event, OLD_PROBABILITY, C)
+        probability[m], complement[m] = surrogate_update(
+            weight * advantage_on_event, OLD_PROBABILITY, C
+        )
         running *= probability[m] / OLD_PROBABILITY
-    return Construction(probability, ratio)
+    return Construction(probability, complement, ratio)
 
 
-def _weights(actions: np.ndarray, probability: np.ndarray, advantage: np.ndarray, clip: bool):
-    """actions [B, 2N] in {0, 1}; probability [2N] of action 1; advantage [2] for (not E, E).
+def _weights(
+    actions: np.ndarray, policy: Construction, advantage: np.ndarray, clip: bool
+) -> np.ndarray:
+    """actions [B, 2N] in {0, 1}; policy: the new policies; advantage [2] for (not E, E).
 
     Returns [B, 2N]: column m - 1 holds R^{1:m-1}(a) A(a), or min(R^{1:m-1}(a), 1) A(a).
     """
     agents = actions.shape[1]
-    factor = np.where(actions == 1, probability, 1.0 - probability) / OLD_PROBABILITY
+    factor = np.where(actions == 1, policy.probability, policy.complement) / OLD_PROBABILITY
     ratio = np.ones(actions.shape)
     ratio[:, 1:] = np.cumprod(factor[:, :-1], axis=1)
     if clip:
@@ -148,14 +168,17 @@ def _weights(actions: np.ndarray, probability: np.ndarray, advantage: np.ndarray
 
 
 def _monte_carlo_variance(
-    agents: int, samples: int, seed: int, probability: np.ndarray, advantage, clip: bool
+    agents: int, samples: int, seed: int, policy: Construction, advantage, clip: bool
 ) -> np.ndarray:
-    """Sample variance (ddof=1) over `samples` uniform joint actions, merged chunk by chunk."""
+    """Sample variance (ddof=1) over `samples` uniform joint actions, merged chunk by chunk.
+
+    The raw and clipped estimates reuse `seed`, so they see the same joint actions.
+    """
     rng = np.random.default_rng(seed)
     count, mean, m2 = 0, np.zeros(agents), np.zeros(agents)
     for start in range(0, samples, CHUNK):
         size = min(CHUNK, samples - start)
-        x = _weights(rng.integers(0, 2, size=(size, agents)), probability, advantage, clip)
+        x = _weights(rng.integers(0, 2, size=(size, agents)), policy, advantage, clip)
         chunk_mean = x.mean(axis=0)
         chunk_m2 = ((x - chunk_mean) ** 2).sum(axis=0)
         total = count + size
@@ -166,16 +189,16 @@ def _monte_carlo_variance(
     return m2 / (count - 1)
 
 
-def _exact_variance(agents: int, probability: np.ndarray, advantage, clip: bool) -> np.ndarray:
+def _exact_variance(agents: int, policy: Construction, advantage, clip: bool) -> np.ndarray:
     """Var under the uniform old policy by enumerating all 2^{2N} joint actions."""
     codes = np.arange(2**agents)[:, None]
     actions = (codes >> np.arange(agents)[None, :]) & 1
-    return _weights(actions, probability, advantage, clip).var(axis=0)
+    return _weights(actions, policy, advantage, clip).var(axis=0)
 
 
-def _expected_ratio_product(probability: np.ndarray) -> np.ndarray:
+def _expected_ratio_product(policy: Construction) -> np.ndarray:
     """E_{a ~ new}[R^{1:m-1}(a)] = prod_{k<m} (p_k^2 + (1 - p_k)^2) / (1/2), shape [2N]."""
-    factor = (probability**2 + (1.0 - probability) ** 2) / OLD_PROBABILITY
+    factor = (policy.probability**2 + policy.complement**2) / OLD_PROBABILITY
     return np.concatenate([[1.0], np.cumprod(factor[:-1])])
 
 
@@ -216,17 +239,13 @@ def proposition1(
         updated_probability=raw.probability,
         ratio=raw.ratio,
         expected_ratio=p_event * raw.ratio,
-        expected_ratio_product=_expected_ratio_product(raw.probability),
+        expected_ratio_product=_expected_ratio_product(raw),
         updated_probability_clipped=clipped.probability,
         weight_clipped=weight_clipped,
         expected_ratio_clipped=p_event * weight_clipped,
-        expected_ratio_product_clipped=_expected_ratio_product(clipped.probability),
-        variance=_monte_carlo_variance(agents, samples, seed, raw.probability, adv, False),
-        variance_clipped=_monte_carlo_variance(
-            agents, samples, seed, clipped.probability, adv, True
-        ),
-        variance_exact=_exact_variance(agents, raw.probability, adv, False) if exact else None,
-        variance_clipped_exact=(
-            _exact_variance(agents, clipped.probability, adv, True) if exact else None
-        ),
+        expected_ratio_product_clipped=_expected_ratio_product(clipped),
+        variance=_monte_carlo_variance(agents, samples, seed, raw, adv, False),
+        variance_clipped=_monte_carlo_variance(agents, samples, seed, clipped, adv, True),
+        variance_exact=_exact_variance(agents, raw, adv, False) if exact else None,
+        variance_clipped_exact=(_exact_variance(agents, clipped, adv, True) if exact else None),
     )

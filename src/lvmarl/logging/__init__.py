@@ -1,0 +1,1 @@
+"""Run outputs: the metrics table, the summary, the progress bar."""

@@ -1,0 +1,1 @@
+"""The training loop: configuration, state, rollout, the compiled iteration and the host loop."""

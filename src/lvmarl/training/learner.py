@@ -1,0 +1,378 @@
+"""The compiled training iteration: rollout, GAE and every update, in one function of the
+``TrainState``. ``Learner`` wires the configuration's choices (algorithm, task, networks) into
+pure functions; the host loop (``loop.py``) only calls ``init``, ``run_chunk`` and ``evaluate``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from lvmarl.algorithms import value_norm
+from lvmarl.algorithms.critic import CriticBatch, normalized_targets, value_loss
+from lvmarl.algorithms.gae import gae
+from lvmarl.algorithms.ppo import apply_updates, make_optimizer, make_ppo_step
+from lvmarl.algorithms.registry import ALGORITHMS
+from lvmarl.algorithms.types import ActorBatch
+from lvmarl.envs.base import Observation, Task
+from lvmarl.networks.mlp import Actor, Critic
+from lvmarl.training.config import TrainConfig
+from lvmarl.training.rollout import Transition, evaluate, rollout
+from lvmarl.training.schemes import sequential_update, simultaneous_update
+from lvmarl.training.state import TrainState
+
+# Metrics reported per update position (the paper's diagnostics) rather than per agent.
+AGENT_METRICS = ("policy_loss", "entropy", "clip_fraction", "approx_kl", "grad_norm")
+
+
+def _stack(trees: list[Any]) -> Any:
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
+
+
+class Learner:
+    """Pure functions for one seed; vmap them over seeds."""
+
+    def __init__(self, config: TrainConfig, task: Task):
+        self.config = config
+        self.task = task
+        self.spec = ALGORITHMS[config.algo]
+        self.num_agents = task.num_agents
+        self.actor = Actor(
+            hidden=config.hidden,
+            action_dim=task.action_dim,
+            discrete=task.discrete,
+            feature_norm=config.feature_norm,
+        )
+        self.critic = Critic(hidden=config.hidden, feature_norm=config.feature_norm)
+        self.num_actor_sets = 1 if self.spec.share_actor else self.num_agents
+        self.num_critics = self.num_agents if self.spec.critic == "local" else 1
+        self.critic_input_dim = task.obs_dim if self.spec.critic == "local" else task.state_dim
+        self.actor_optimizer = make_optimizer(config.max_grad_norm, config.adam_eps)
+        self.critic_optimizer = make_optimizer(config.max_grad_norm, config.adam_eps)
+        self.actor_step = self._make_actor_step()
+
+    # -- networks ---------------------------------------------------------------------------
+
+    def policy(self, params: Any, obs: jax.Array, action_mask: jax.Array):
+        """The action distribution of one parameter set: obs [..., D], mask [..., A]."""
+        return self.actor.apply({"params": params}, obs, action_mask)
+
+    def value(self, params: Any, inputs: jax.Array) -> jax.Array:
+        return self.critic.apply({"params": params}, inputs)
+
+    def agent_params(self, actor_params: Any) -> Any:
+        """One parameter set per agent, [N, ...] (the shared set repeated when sharing)."""
+        if self.spec.share_actor:
+            return jax.tree.map(
+                lambda x: jnp.broadcast_to(x, (self.num_agents,) + x.shape[1:]), actor_params
+            )
+        return actor_params
+
+    def critic_inputs(self, observation: Observation) -> jax.Array:
+        """[..., C, D_critic]: the global state, or each agent's own observation."""
+        if self.spec.critic == "local":
+            return observation.obs
+        return observation.global_state[..., None, :]
+
+    def _make_actor_step(self):
+        c = self.config
+        if self.spec.trust_region == "trpo":
+            from lvmarl.algorithms.trpo import make_trpo_step
+
+            return make_trpo_step(
+                self.policy,
+                kl_threshold=c.kl_threshold,
+                cg_iters=c.cg_iters,
+                cg_damping=c.cg_damping,
+                ls_steps=c.ls_steps,
+                backtrack_coef=c.backtrack_coef,
+                accept_ratio=c.accept_ratio,
+                kl=c.trpo_kl,
+            )
+        return make_ppo_step(
+            self.policy,
+            self.actor_optimizer,
+            clip=c.clip,
+            entropy_coef=c.entropy_coef,
+            epochs=c.ppo_epochs,
+            num_minibatches=c.num_minibatches,
+        )
+
+    # -- state ------------------------------------------------------------------------------
+
+    def init(self, key: jax.Array) -> TrainState:
+        key, key_actor, key_critic, key_env = jax.random.split(key, 4)
+        obs = jnp.zeros((self.task.obs_dim,), jnp.float32)
+        mask = jnp.ones((self.task.action_dim,), jnp.float32)
+        actor_params = _stack(
+            [
+                self.actor.init(k, obs, mask)["params"]
+                for k in jax.random.split(key_actor, self.num_actor_sets)
+            ]
+        )
+        critic_params = _stack(
+            [
+                self.critic.init(k, jnp.zeros((self.critic_input_dim,), jnp.float32))["params"]
+                for k in jax.random.split(key_critic, self.num_critics)
+            ]
+        )
+        env_state, observation = jax.vmap(self.task.reset)(
+            jax.random.split(key_env, self.config.n_envs)
+        )
+        return TrainState(
+            actor_params=actor_params,
+            actor_opt_state=jax.vmap(self.actor_optimizer.init)(actor_params),
+            critic_params=critic_params,
+            critic_opt_state=jax.vmap(self.critic_optimizer.init)(critic_params),
+            value_norm=_stack([value_norm.init()] * self.num_critics),
+            env_state=env_state,
+            observation=observation,
+            key=key,
+            iteration=jnp.zeros((), jnp.int32),
+            env_steps=jnp.zeros((), jnp.int32),
+        )
+
+    # -- one iteration ----------------------------------------------------------------------
+
+    def _values(self, state: TrainState, observation: Observation) -> jax.Array:
+        """Denormalized values [..., C] of every critic on its own input."""
+        inputs = self.critic_inputs(observation)
+        lead = inputs.ndim - 2
+        values = jax.vmap(self.value, in_axes=(0, lead), out_axes=lead)(state.critic_params, inputs)
+        if self.config.use_value_norm:
+            values = jax.vmap(value_norm.denormalize, in_axes=(0, lead), out_axes=lead)(
+                state.value_norm, values
+            )
+        return values
+
+    def _learning_rates(self, iteration: jax.Array) -> tuple[jax.Array, jax.Array]:
+        c = self.config
+        scale = 1.0
+        if c.lr_decay:
+            scale = 1.0 - iteration.astype(jnp.float32) / max(c.iterations, 1)
+        return jnp.asarray(c.lr * scale, jnp.float32), jnp.asarray(c.critic_lr * scale, jnp.float32)
+
+    def _actor_data(self, transitions: Transition, advantages: jax.Array) -> ActorBatch:
+        """Agent-major samples [N, T·E, ...]; advantages: [T, E, N]."""
+
+        def agent_major(x):  # [T, E, N, ...] -> [N, T*E, ...]
+            x = jnp.moveaxis(x, 2, 0)
+            return x.reshape((x.shape[0], -1) + x.shape[3:])
+
+        obs = transitions.observation
+        return ActorBatch(
+            obs=agent_major(obs.obs),
+            action_mask=agent_major(obs.action_mask),
+            actions=agent_major(transitions.actions),
+            old_log_prob=agent_major(transitions.log_prob),
+            advantage=agent_major(advantages),
+            active=agent_major(obs.active),
+        )
+
+    def _critic_update(self, state: TrainState, batch: CriticBatch, key: jax.Array, lr):
+        """Train each critic (vmapped over C) for ``critic_epochs`` × ``critic_minibatches``.
+
+        batch: inputs [C, B, D], old_values [C, B] (normalized units), returns [C, B] (raw).
+        """
+        c = self.config
+        batch_size = batch.returns.shape[1]
+
+        def loss_fn(params, norm, mb):
+            values = self.value(params, mb.inputs)
+            targets, norm = normalized_targets(norm, mb.returns, c.use_value_norm)
+            loss = value_loss(
+                values,
+                mb.old_values,
+                targets,
+                c.value_clip,
+                c.huber_delta,
+                c.use_clipped_value_loss,
+            )
+            return c.value_loss_coef * loss, norm
+
+        def train_one(params, opt_state, norm, data, key):
+            def one_minibatch(carry, index):
+                params, opt_state, norm = carry
+                mb = jax.tree.map(lambda x: x[index], data)
+                (loss, norm), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, norm, mb)
+                updates, opt_state = self.critic_optimizer.update(grads, opt_state, params)
+                return (apply_updates(params, updates, lr), opt_state, norm), loss
+
+            def one_epoch(carry, epoch_key):
+                if c.critic_minibatches == 1:
+                    indices = jnp.arange(batch_size)[None]
+                else:
+                    indices = jax.random.permutation(epoch_key, batch_size).reshape(
+                        c.critic_minibatches, -1
+                    )
+                return jax.lax.scan(one_minibatch, carry, indices)
+
+            (params, opt_state, norm), losses = jax.lax.scan(
+                one_epoch, (params, opt_state, norm), jax.random.split(key, c.critic_epochs)
+            )
+            return params, opt_state, norm, losses.mean()
+
+        keys = jax.random.split(key, self.num_critics)
+        params, opt_state, norm, losses = jax.vmap(train_one)(
+            state.critic_params, state.critic_opt_state, state.value_norm, batch, keys
+        )
+        return params, opt_state, norm, losses.mean()
+
+    def iteration(self, state: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
+        """One training iteration; metrics are scalars or [N] (by position or by agent)."""
+        c = self.config
+        key, key_rollout, key_order, key_actor, key_critic = jax.random.split(state.key, 5)
+        env_state, observation, tr = rollout(
+            self.task,
+            self.policy,
+            self.agent_params(state.actor_params),
+            state.env_state,
+            state.observation,
+            key_rollout,
+            c.rollout_len,
+        )
+
+        # Advantages and targets, on denormalized values, one channel per critic: [T, E, C].
+        values = self._values(state, tr.observation)
+        next_values = self._values(state, tr.final_observation)
+        channels = values.shape[-1]
+        returns = gae(
+            jnp.broadcast_to(tr.reward[..., None], values.shape),
+            values,
+            next_values,
+            jnp.broadcast_to(tr.terminated[..., None], values.shape),
+            jnp.broadcast_to(tr.truncated[..., None], values.shape),
+            c.gamma,
+            c.gae_lambda,
+            c.truncation,
+        )
+        agent_advantages = jnp.broadcast_to(
+            returns.advantages, values.shape[:-1] + (self.num_agents,)
+        )
+        if channels not in (1, self.num_agents):
+            raise ValueError("critic channels must be 1 or one per agent")
+
+        actor_lr, critic_lr = self._learning_rates(state.iteration)
+        data = self._actor_data(tr, agent_advantages)
+        if self.spec.update == "sequential":
+            order = jnp.arange(self.num_agents)
+            if not c.fixed_order:
+                order = jax.random.permutation(key_order, self.num_agents)
+            actor_params, actor_opt, actor_metrics = sequential_update(
+                self.actor_step,
+                self.policy,
+                self.spec.weight,
+                state.actor_params,
+                state.actor_opt_state,
+                data,
+                order,
+                key_actor,
+                actor_lr,
+            )
+        else:
+            actor_params, actor_opt, actor_metrics = simultaneous_update(
+                self.actor_step,
+                self.spec.share_actor,
+                state.actor_params,
+                state.actor_opt_state,
+                data,
+                key_actor,
+                actor_lr,
+            )
+
+        def channel_major(x):  # [T, E, C, ...] -> [C, T*E, ...]
+            x = jnp.moveaxis(x, 2, 0)
+            return x.reshape((x.shape[0], -1) + x.shape[3:])
+
+        old_values = values
+        if c.use_value_norm:
+            old_values = jax.vmap(value_norm.normalize, in_axes=(0, 2), out_axes=2)(
+                state.value_norm, values
+            )
+        critic_batch = CriticBatch(
+            inputs=channel_major(self.critic_inputs(tr.observation)),
+            old_values=channel_major(old_values),
+            returns=channel_major(returns.returns),
+        )
+        critic_params, critic_opt, norm, critic_loss = self._critic_update(
+            state, critic_batch, key_critic, critic_lr
+        )
+
+        done = (tr.terminated | tr.truncated).astype(jnp.float32)
+        episodes = done.sum()
+        metrics = self._iteration_metrics(actor_metrics)
+        metrics.update(
+            train_return=jnp.where(
+                episodes > 0, (tr.episode_return * done).sum() / jnp.maximum(episodes, 1), jnp.nan
+            ),
+            episodes=episodes,
+            critic_loss=critic_loss,
+            value_mean=values.mean(),
+        )
+        new_state = state.replace(
+            actor_params=actor_params,
+            actor_opt_state=actor_opt,
+            critic_params=critic_params,
+            critic_opt_state=critic_opt,
+            value_norm=norm,
+            env_state=env_state,
+            observation=observation,
+            key=key,
+            iteration=state.iteration + 1,
+            env_steps=state.env_steps + c.batch_size,
+        )
+        metrics["env_steps"] = new_state.env_steps
+        return new_state, metrics
+
+    def _iteration_metrics(self, actor_metrics: dict[str, jax.Array]) -> dict[str, jax.Array]:
+        """Position-indexed metrics stay by position; per-agent ones are scattered by agent id."""
+        agent = actor_metrics.pop("agent")
+        out = {}
+        for name, value in actor_metrics.items():
+            if name in AGENT_METRICS:
+                out[f"{name}_agent"] = jnp.zeros_like(value).at[agent].set(value)
+            else:
+                out[f"{name}_pos"] = value
+        out["order_pos"] = agent
+        return out
+
+    # -- compiled entry points (vmapped over seeds) -----------------------------------------
+
+    def run_chunk(self, states: TrainState, iterations: int):
+        """``iterations`` iterations of every seed [S, ...]; metrics [S, iterations, ...]."""
+
+        def chunk(state):
+            return jax.lax.scan(lambda s, _: self.iteration(s), state, None, length=iterations)
+
+        return jax.vmap(chunk)(states)
+
+    def compile_chunk(self, states: TrainState, iterations: int):
+        """Compile ``run_chunk`` ahead of time (so compile time is measured apart); the compiled
+        function consumes its input states (their buffers are donated)."""
+        fn = jax.jit(self.run_chunk, static_argnums=(1,), donate_argnums=(0,))
+        compiled = fn.lower(states, iterations).compile()
+        return lambda s: compiled(s)
+
+    def init_seeds(self, keys: jax.Array) -> TrainState:
+        """Fresh states for every seed key [S, 2]."""
+        return jax.jit(jax.vmap(self.init))(keys)
+
+    def evaluate_seeds(self, states: TrainState, keys: jax.Array) -> jax.Array:
+        """Mean deterministic team return per seed: [S]."""
+
+        def one(state, key):
+            returns = evaluate(
+                self.task,
+                self.policy,
+                self.agent_params(state.actor_params),
+                key,
+                self.config.eval_episodes,
+            )
+            return returns.mean()
+
+        return jax.vmap(one)(states, keys)
+
+    def compile_evaluate(self, states: TrainState, keys: jax.Array):
+        return jax.jit(self.evaluate_seeds).lower(states, keys).compile()

@@ -1,0 +1,154 @@
+"""The host loop of ``lvmarl train``: compile, run compiled chunks of iterations for all seeds
+at once, evaluate, and write the run folder."""
+
+from __future__ import annotations
+
+import datetime as _dt
+import math
+import platform
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from lvmarl import __version__
+from lvmarl.config import ConfigError, save_yaml, to_dict
+from lvmarl.envs import Task, make
+from lvmarl.logging.metrics import MetricsWriter, flatten_iteration, write_json
+from lvmarl.logging.progress import Progress
+from lvmarl.training.config import TrainConfig
+from lvmarl.training.learner import Learner
+
+
+def default_out_dir(config: TrainConfig) -> Path:
+    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S-%f")
+    return Path("runs") / config.env / config.algo / stamp
+
+
+def prepare_out_dir(config: TrainConfig) -> tuple[TrainConfig, Path]:
+    """Resolve the output folder; refuse one that already holds a run (nothing is overwritten)."""
+    out = Path(config.out) if config.out else default_out_dir(config)
+    if out.exists() and any(out.iterdir()):
+        raise ConfigError(f"out folder {str(out)!r} is not empty; choose another out=")
+    return replace(config, out=str(out)), out
+
+
+def _chunks(iterations: int, size: int) -> list[int]:
+    sizes = [size] * (iterations // size)
+    if iterations % size:
+        sizes.append(iterations % size)
+    return sizes
+
+
+def make_task(config: TrainConfig) -> Task:
+    """The configured task; bad task options raise ValueError."""
+    return make(config.env, action_space=config.action_space, episode_length=config.episode_length)
+
+
+def train(config: TrainConfig, out: Path | None = None, task: Task | None = None) -> dict[str, Any]:
+    """Train ``config.seeds`` seeds and write ``config.yaml``, ``metrics.csv``, ``summary.json``.
+
+    Returns the summary. The folder is created only after the task and algorithm are built.
+    """
+    task = task if task is not None else make_task(config)
+    learner = Learner(config, task)
+    if out is None:
+        config, out = prepare_out_dir(config)
+    out.mkdir(parents=True, exist_ok=True)
+    save_yaml(config, out / "config.yaml")
+
+    seeds = [config.seed + i for i in range(config.seeds)]
+    keys = jax.numpy.stack([jax.random.PRNGKey(s) for s in seeds])
+    eval_key = jax.random.PRNGKey(config.seed + 1_000_003)
+
+    compile_start = time.perf_counter()
+    states = learner.init_seeds(keys)
+    chunk_sizes = _chunks(config.iterations, config.log_interval)
+    compiled = {n: learner.compile_chunk(states, n) for n in sorted(set(chunk_sizes))}
+    evaluate = learner.compile_evaluate(states, keys)
+    compile_seconds = time.perf_counter() - compile_start
+
+    def run_eval(states, index):
+        eval_keys = jax.random.split(jax.random.fold_in(eval_key, index), len(seeds))
+        return np.asarray(evaluate(states, eval_keys))
+
+    initial_eval = run_eval(states, 0)
+    writer = MetricsWriter(out / "metrics.csv")
+    progress = Progress(
+        config.iterations * config.batch_size, config.progress, f"{config.algo} {config.env}"
+    )
+    progress.write(
+        f"{config.algo} on {config.env}: {len(seeds)} seed(s), {config.iterations} iterations "
+        f"of {config.batch_size} steps; compiled in {compile_seconds:.1f}s; "
+        f"initial eval return {initial_eval.mean():.2f}"
+    )
+
+    train_seconds = 0.0
+    iteration = 0
+    next_eval = config.eval_interval or math.inf
+    eval_return = initial_eval
+    eval_history = [(0, 0, initial_eval.tolist())]
+    try:
+        for size in chunk_sizes:
+            start = time.perf_counter()
+            states, metrics = compiled[size](states)
+            metrics = jax.device_get(metrics)
+            train_seconds += time.perf_counter() - start
+            iteration += size
+            evaluated = iteration >= next_eval or iteration == config.iterations
+            if evaluated:
+                eval_return = run_eval(states, iteration)
+                eval_history.append(
+                    (iteration, iteration * config.batch_size, eval_return.tolist())
+                )
+                while next_eval <= iteration:
+                    next_eval += config.eval_interval or math.inf
+            rows = []
+            for s_index, seed in enumerate(seeds):
+                seed_metrics = {k: v[s_index] for k, v in metrics.items()}
+                for i in range(size):
+                    row = flatten_iteration(seed_metrics, i)
+                    row["seed"] = seed
+                    row["iteration"] = iteration - size + i + 1
+                    last = i == size - 1
+                    row["eval_return"] = float(eval_return[s_index]) if evaluated and last else ""
+                    rows.append(row)
+            writer.write(rows)
+            latest = float(np.nanmean(metrics["train_return"][:, -1]))
+            progress.update(
+                size * config.batch_size, latest, float(eval_return.mean()) if evaluated else None
+            )
+    finally:
+        writer.close()
+        progress.close()
+
+    env_steps = config.iterations * config.batch_size
+    summary = {
+        "algo": config.algo,
+        "env": config.env,
+        "seeds": seeds,
+        "env_steps": env_steps,
+        "iterations": config.iterations,
+        "wall_seconds": round(train_seconds, 3),
+        "compile_seconds": round(compile_seconds, 3),
+        "sps": round(env_steps * len(seeds) / max(train_seconds, 1e-9), 1),
+        "initial_eval_return": initial_eval.tolist(),
+        "final_eval_return": eval_return.tolist(),
+        "final_eval_return_mean": float(eval_return.mean()),
+        "eval_history": [
+            {"iteration": it, "env_steps": steps, "eval_return": ret}
+            for it, steps, ret in eval_history
+        ],
+        "config": to_dict(config),
+        "versions": {
+            "lvmarl": __version__,
+            "jax": jax.__version__,
+            "python": platform.python_version(),
+            "backend": jax.default_backend(),
+        },
+    }
+    write_json(out / "summary.json", summary)
+    return summary
