@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from lvmarl.algorithms.minibatches import minibatch_mean, run_epochs
 from lvmarl.algorithms.types import ActorBatch, masked_mean, masked_variance
 
 # (params, obs [B, D], action_mask [B, A]) -> distribution over [B] samples
@@ -56,14 +57,6 @@ def apply_updates(params: Any, updates: Any, learning_rate: jax.Array) -> Any:
     return jax.tree.map(lambda p, u: p - learning_rate * u, params, updates)
 
 
-def minibatch_indices(key: jax.Array, batch_size: int, num_minibatches: int) -> jax.Array:
-    """A fresh shuffle split into minibatches: [num_minibatches, batch_size // num_minibatches]."""
-    if num_minibatches == 1:
-        return jnp.arange(batch_size)[None]
-    order = jax.random.permutation(key, batch_size)
-    return order.reshape(num_minibatches, batch_size // num_minibatches)
-
-
 def make_ppo_step(
     apply: PolicyApply,
     optimizer: optax.GradientTransformation,
@@ -80,12 +73,9 @@ def make_ppo_step(
     """
 
     def step(params, opt_state, batch: ActorBatch, weight: jax.Array, key: jax.Array, lr):
-        batch_size = batch.advantage.shape[0]
-
-        def one_minibatch(carry, index):
+        def one_minibatch(carry, minibatch):
             params, opt_state = carry
-            mb = jax.tree.map(lambda x: x[index], batch)
-            mb_weight = weight[index]
+            mb, mb_weight = minibatch
             grad_fn = jax.value_and_grad(ppo_loss, has_aux=True)
             (_, metrics), grads = grad_fn(params, apply, mb, mb_weight, clip, entropy_coef)
             updates, opt_state = optimizer.update(grads, opt_state, params)
@@ -94,13 +84,9 @@ def make_ppo_step(
             metrics["adv_variance"] = masked_variance(mb_weight * mb.advantage, mb.active)
             return (params, opt_state), metrics
 
-        def one_epoch(carry, epoch_key):
-            indices = minibatch_indices(epoch_key, batch_size, num_minibatches)
-            return jax.lax.scan(one_minibatch, carry, indices)
-
-        (params, opt_state), metrics = jax.lax.scan(
-            one_epoch, (params, opt_state), jax.random.split(key, epochs)
+        (params, opt_state), metrics = run_epochs(
+            one_minibatch, (params, opt_state), (batch, weight), key, epochs, num_minibatches
         )
-        return params, opt_state, jax.tree.map(jnp.mean, metrics)
+        return params, opt_state, minibatch_mean(metrics)
 
     return step

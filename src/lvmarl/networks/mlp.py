@@ -29,7 +29,9 @@ class MLP(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         if self.feature_norm:
-            x = nn.LayerNorm(epsilon=LAYER_NORM_EPS, name="feature_norm")(x)
+            x = nn.LayerNorm(epsilon=LAYER_NORM_EPS, use_fast_variance=False, name="feature_norm")(
+                x
+            )
         for i, width in enumerate(self.hidden):
             x = nn.Dense(
                 width,
@@ -38,7 +40,7 @@ class MLP(nn.Module):
                 name=f"dense_{i}",
             )(x)
             x = nn.relu(x)
-            x = nn.LayerNorm(epsilon=LAYER_NORM_EPS, name=f"norm_{i}")(x)
+            x = nn.LayerNorm(epsilon=LAYER_NORM_EPS, use_fast_variance=False, name=f"norm_{i}")(x)
         return x
 
 

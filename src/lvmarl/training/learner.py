@@ -13,6 +13,7 @@ import jax.numpy as jnp
 from lvmarl.algorithms import value_norm
 from lvmarl.algorithms.critic import CriticBatch, normalized_targets, value_loss
 from lvmarl.algorithms.gae import gae
+from lvmarl.algorithms.minibatches import run_epochs
 from lvmarl.algorithms.ppo import apply_updates, make_optimizer, make_ppo_step
 from lvmarl.algorithms.registry import ALGORITHMS
 from lvmarl.algorithms.types import ActorBatch
@@ -25,6 +26,15 @@ from lvmarl.training.state import TrainState
 
 # Metrics reported per update position (the paper's diagnostics) rather than per agent.
 AGENT_METRICS = ("policy_loss", "entropy", "clip_fraction", "approx_kl", "grad_norm")
+
+
+def map_over_leading_axis(fn, args: tuple) -> Any:
+    """``vmap`` over a leading axis, except that an axis of size 1 is squeezed: XLA's CPU
+    backend runs batched matmuls with a batch of one several times slower than plain ones."""
+    if jax.tree.leaves(args)[0].shape[0] == 1:
+        out = fn(*jax.tree.map(lambda x: x[0], args))
+        return jax.tree.map(lambda x: x[None], out)
+    return jax.vmap(fn)(*args)
 
 
 def _stack(trees: list[Any]) -> Any:
@@ -138,13 +148,11 @@ class Learner:
 
     def _values(self, state: TrainState, observation: Observation) -> jax.Array:
         """Denormalized values [..., C] of every critic on its own input."""
-        inputs = self.critic_inputs(observation)
-        lead = inputs.ndim - 2
-        values = jax.vmap(self.value, in_axes=(0, lead), out_axes=lead)(state.critic_params, inputs)
+        inputs = jnp.moveaxis(self.critic_inputs(observation), -2, 0)  # [C, ..., D]
+        values = map_over_leading_axis(self.value, (state.critic_params, inputs))
         if self.config.use_value_norm:
-            values = jax.vmap(value_norm.denormalize, in_axes=(0, lead), out_axes=lead)(
-                state.value_norm, values
-            )
+            values = jax.vmap(value_norm.denormalize)(state.value_norm, values)
+        values = jnp.moveaxis(values, 0, -1)
         return values
 
     def _learning_rates(self, iteration: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -177,8 +185,6 @@ class Learner:
         batch: inputs [C, B, D], old_values [C, B] (normalized units), returns [C, B] (raw).
         """
         c = self.config
-        batch_size = batch.returns.shape[1]
-
         def loss_fn(params, norm, mb):
             values = self.value(params, mb.inputs)
             targets, norm = normalized_targets(norm, mb.returns, c.use_value_norm)
@@ -193,31 +199,25 @@ class Learner:
             return c.value_loss_coef * loss, norm
 
         def train_one(params, opt_state, norm, data, key):
-            def one_minibatch(carry, index):
+            def one_minibatch(carry, mb):
                 params, opt_state, norm = carry
-                mb = jax.tree.map(lambda x: x[index], data)
                 (loss, norm), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, norm, mb)
                 updates, opt_state = self.critic_optimizer.update(grads, opt_state, params)
                 return (apply_updates(params, updates, lr), opt_state, norm), loss
 
-            def one_epoch(carry, epoch_key):
-                if c.critic_minibatches == 1:
-                    indices = jnp.arange(batch_size)[None]
-                else:
-                    indices = jax.random.permutation(epoch_key, batch_size).reshape(
-                        c.critic_minibatches, -1
-                    )
-                return jax.lax.scan(one_minibatch, carry, indices)
-
-            (params, opt_state, norm), losses = jax.lax.scan(
-                one_epoch, (params, opt_state, norm), jax.random.split(key, c.critic_epochs)
+            (params, opt_state, norm), losses = run_epochs(
+                one_minibatch,
+                (params, opt_state, norm),
+                data,
+                key,
+                c.critic_epochs,
+                c.critic_minibatches,
             )
             return params, opt_state, norm, losses.mean()
 
         keys = jax.random.split(key, self.num_critics)
-        params, opt_state, norm, losses = jax.vmap(train_one)(
-            state.critic_params, state.critic_opt_state, state.value_norm, batch, keys
-        )
+        args = (state.critic_params, state.critic_opt_state, state.value_norm, batch, keys)
+        params, opt_state, norm, losses = map_over_leading_axis(train_one, args)
         return params, opt_state, norm, losses.mean()
 
     def iteration(self, state: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:

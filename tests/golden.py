@@ -1,0 +1,34 @@
+"""Reading the reference's golden vectors (``shared/golden``, described in its README.md)."""
+
+from __future__ import annotations
+
+import functools
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+GOLDEN_DIR = Path(__file__).resolve().parents[2] / "shared" / "golden"
+
+
+@functools.cache
+def load(filename: str) -> dict[str, Any]:
+    """The parsed JSON of one golden file (cached: several tests read the same file)."""
+    with open(GOLDEN_DIR / filename) as f:
+        return json.load(f)
+
+
+def array(entry: dict[str, Any]) -> np.ndarray:
+    """A stored tensor ``{"name", "shape", "dtype", "values"}`` as an array of its dtype.
+
+    Values pass through float64 first: each float32 is stored as the shortest decimal that
+    round-trips it, so the cast recovers the exact bits the reference used.
+    """
+    values = np.asarray(entry["values"], np.float64).astype(entry["dtype"])
+    return values.reshape(entry["shape"])
+
+
+def named(entries: list[dict[str, Any]]) -> dict[str, np.ndarray]:
+    """A stored parameter list -> {reference name: array}, in the stored (torch) order."""
+    return {entry["name"]: array(entry) for entry in entries}
