@@ -85,6 +85,8 @@ def _coerce(key: str, raw: Any, hint: Any) -> Any:
         return tuple(_coerce(key, item, element) for item in items)
     if isinstance(raw, str):
         return _parse_scalar(key, raw, hint)
+    if isinstance(raw, bool) and hint is not bool:
+        raise ConfigError(f"{key} must be {getattr(hint, '__name__', hint)}, got {raw!r}")
     if hint is float and isinstance(raw, int | float) and not isinstance(raw, bool):
         return float(raw)
     if hint is int and isinstance(raw, float) and raw.is_integer():

@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 
 from lvmarl.networks.distributions import Categorical, Gaussian
+from lvmarl.networks.layer_norm import LayerNorm
 
 RELU_GAIN = float(jnp.sqrt(2.0))
 LAYER_NORM_EPS = 1e-5
@@ -29,9 +30,7 @@ class MLP(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         if self.feature_norm:
-            x = nn.LayerNorm(epsilon=LAYER_NORM_EPS, use_fast_variance=False, name="feature_norm")(
-                x
-            )
+            x = LayerNorm(epsilon=LAYER_NORM_EPS, name="feature_norm")(x)
         for i, width in enumerate(self.hidden):
             x = nn.Dense(
                 width,
@@ -40,7 +39,7 @@ class MLP(nn.Module):
                 name=f"dense_{i}",
             )(x)
             x = nn.relu(x)
-            x = nn.LayerNorm(epsilon=LAYER_NORM_EPS, use_fast_variance=False, name=f"norm_{i}")(x)
+            x = LayerNorm(epsilon=LAYER_NORM_EPS, name=f"norm_{i}")(x)
         return x
 
 

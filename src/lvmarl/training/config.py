@@ -65,6 +65,12 @@ class TrainConfig:
     trpo_kl: Literal["true", "reference"] = field(
         "true", "categorical KL in TRPO: true KL, or the reference's approximation"
     )
+    update_seed_batch: int | None = field(
+        None,
+        "seeds updated side by side (vmap) per step of a compiled loop; 0: all at once; "
+        "default: 1 on CPU (batched matmuls are slow there), all at once on accelerators",
+        min=0,
+    )
     eval_interval: int = field(
         25, "evaluate every this many iterations (0: only at the end)", min=0
     )

@@ -5,7 +5,7 @@ pure functions; the host loop (``loop.py``) only calls ``init``, ``run_chunk`` a
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -37,6 +37,28 @@ def map_over_leading_axis(fn, args: tuple) -> Any:
     return jax.vmap(fn)(*args)
 
 
+def map_seeds(fn, args: tuple, batch: int) -> Any:
+    """Apply ``fn`` to every seed [S, ...]: ``batch`` seeds at a time side by side (``vmap``),
+    the batches one after another inside the compiled program; 0 means all seeds at once."""
+    seeds = jax.tree.leaves(args)[0].shape[0]
+    if batch == 0 or batch >= seeds:
+        return map_over_leading_axis(fn, args)
+    if batch == 1:
+        return jax.lax.map(lambda a: fn(*a), args)
+    return jax.lax.map(lambda a: fn(*a), args, batch_size=batch)
+
+
+class Collected(NamedTuple):
+    """One iteration's rollout with its advantages: transitions [T, E, ...]; values,
+    advantages, returns: [T, E, C] (denormalized); key: the key of the updates."""
+
+    transitions: Transition
+    values: jax.Array
+    advantages: jax.Array
+    returns: jax.Array
+    key: jax.Array
+
+
 def _stack(trees: list[Any]) -> Any:
     return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
 
@@ -62,6 +84,9 @@ class Learner:
         self.actor_optimizer = make_optimizer(config.max_grad_norm, config.adam_eps)
         self.critic_optimizer = make_optimizer(config.max_grad_norm, config.adam_eps)
         self.actor_step = self._make_actor_step()
+        self.update_seed_batch = config.update_seed_batch
+        if self.update_seed_batch is None:
+            self.update_seed_batch = 1 if jax.default_backend() == "cpu" else 0
 
     # -- networks ---------------------------------------------------------------------------
 
@@ -185,6 +210,7 @@ class Learner:
         batch: inputs [C, B, D], old_values [C, B] (normalized units), returns [C, B] (raw).
         """
         c = self.config
+
         def loss_fn(params, norm, mb):
             values = self.value(params, mb.inputs)
             targets, norm = normalized_targets(norm, mb.returns, c.use_value_norm)
@@ -220,10 +246,10 @@ class Learner:
         params, opt_state, norm, losses = map_over_leading_axis(train_one, args)
         return params, opt_state, norm, losses.mean()
 
-    def iteration(self, state: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
-        """One training iteration; metrics are scalars or [N] (by position or by agent)."""
+    def collect(self, state: TrainState) -> tuple[TrainState, Collected]:
+        """Roll out the current policies and compute advantages and value targets."""
         c = self.config
-        key, key_rollout, key_order, key_actor, key_critic = jax.random.split(state.key, 5)
+        key, key_rollout, key_learn = jax.random.split(state.key, 3)
         env_state, observation, tr = rollout(
             self.task,
             self.policy,
@@ -233,11 +259,9 @@ class Learner:
             key_rollout,
             c.rollout_len,
         )
-
         # Advantages and targets, on denormalized values, one channel per critic: [T, E, C].
         values = self._values(state, tr.observation)
         next_values = self._values(state, tr.final_observation)
-        channels = values.shape[-1]
         returns = gae(
             jnp.broadcast_to(tr.reward[..., None], values.shape),
             values,
@@ -248,12 +272,22 @@ class Learner:
             c.gae_lambda,
             c.truncation,
         )
-        agent_advantages = jnp.broadcast_to(
-            returns.advantages, values.shape[:-1] + (self.num_agents,)
+        state = state.replace(
+            env_state=env_state,
+            observation=observation,
+            key=key,
+            env_steps=state.env_steps + c.batch_size,
         )
-        if channels not in (1, self.num_agents):
-            raise ValueError("critic channels must be 1 or one per agent")
+        return state, Collected(tr, values, returns.advantages, returns.returns, key_learn)
 
+    def learn(self, state: TrainState, collected: Collected):
+        """Update every actor (by the algorithm's scheme), then the critics."""
+        c = self.config
+        tr, values = collected.transitions, collected.values
+        key_order, key_actor, key_critic = jax.random.split(collected.key, 3)
+        agent_advantages = jnp.broadcast_to(
+            collected.advantages, values.shape[:-1] + (self.num_agents,)
+        )
         actor_lr, critic_lr = self._learning_rates(state.iteration)
         data = self._actor_data(tr, agent_advantages)
         if self.spec.update == "sequential":
@@ -294,7 +328,7 @@ class Learner:
         critic_batch = CriticBatch(
             inputs=channel_major(self.critic_inputs(tr.observation)),
             old_values=channel_major(old_values),
-            returns=channel_major(returns.returns),
+            returns=channel_major(collected.returns),
         )
         critic_params, critic_opt, norm, critic_loss = self._critic_update(
             state, critic_batch, key_critic, critic_lr
@@ -310,6 +344,7 @@ class Learner:
             episodes=episodes,
             critic_loss=critic_loss,
             value_mean=values.mean(),
+            env_steps=state.env_steps,
         )
         new_state = state.replace(
             actor_params=actor_params,
@@ -317,14 +352,14 @@ class Learner:
             critic_params=critic_params,
             critic_opt_state=critic_opt,
             value_norm=norm,
-            env_state=env_state,
-            observation=observation,
-            key=key,
             iteration=state.iteration + 1,
-            env_steps=state.env_steps + c.batch_size,
         )
-        metrics["env_steps"] = new_state.env_steps
         return new_state, metrics
+
+    def iteration(self, state: TrainState) -> tuple[TrainState, dict[str, jax.Array]]:
+        """One training iteration of one seed; metrics are scalars or [N] (by position or by
+        agent)."""
+        return self.learn(*self.collect(state))
 
     def _iteration_metrics(self, actor_metrics: dict[str, jax.Array]) -> dict[str, jax.Array]:
         """Position-indexed metrics stay by position; per-agent ones are scattered by agent id."""
@@ -343,10 +378,12 @@ class Learner:
     def run_chunk(self, states: TrainState, iterations: int):
         """``iterations`` iterations of every seed [S, ...]; metrics [S, iterations, ...]."""
 
-        def chunk(state):
-            return jax.lax.scan(lambda s, _: self.iteration(s), state, None, length=iterations)
+        def one_iteration(states, _):
+            states, collected = map_over_leading_axis(self.collect, (states,))
+            return map_seeds(self.learn, (states, collected), self.update_seed_batch)
 
-        return jax.vmap(chunk)(states)
+        states, metrics = jax.lax.scan(one_iteration, states, None, length=iterations)
+        return states, jax.tree.map(lambda m: jnp.swapaxes(m, 0, 1), metrics)
 
     def compile_chunk(self, states: TrainState, iterations: int):
         """Compile ``run_chunk`` ahead of time (so compile time is measured apart); the compiled
@@ -356,8 +393,13 @@ class Learner:
         return lambda s: compiled(s)
 
     def init_seeds(self, keys: jax.Array) -> TrainState:
-        """Fresh states for every seed key [S, 2]."""
-        return jax.jit(jax.vmap(self.init))(keys)
+        """Fresh states for every seed key [S, 2].
+
+        Seeds are initialised one by one and stacked: a compiled, vmapped initialisation (its
+        batched QR decompositions for the orthogonal init) hangs on XLA's CPU backend.
+        """
+        init = jax.jit(self.init)
+        return _stack([init(key) for key in keys])
 
     def evaluate_seeds(self, states: TrainState, keys: jax.Array) -> jax.Array:
         """Mean deterministic team return per seed: [S]."""
@@ -372,7 +414,7 @@ class Learner:
             )
             return returns.mean()
 
-        return jax.vmap(one)(states, keys)
+        return map_over_leading_axis(one, (states, keys))
 
     def compile_evaluate(self, states: TrainState, keys: jax.Array):
         return jax.jit(self.evaluate_seeds).lower(states, keys).compile()

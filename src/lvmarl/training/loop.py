@@ -31,6 +31,8 @@ def default_out_dir(config: TrainConfig) -> Path:
 def prepare_out_dir(config: TrainConfig) -> tuple[TrainConfig, Path]:
     """Resolve the output folder; refuse one that already holds a run (nothing is overwritten)."""
     out = Path(config.out) if config.out else default_out_dir(config)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"out {str(out)!r} is a file, not a folder; choose another out=")
     if out.exists() and any(out.iterdir()):
         raise ConfigError(f"out folder {str(out)!r} is not empty; choose another out=")
     return replace(config, out=str(out)), out

@@ -1,0 +1,56 @@
+"""Short learning tests: each PPO-family algorithm must improve its deterministic evaluation
+return on MPE simple_spread (continuous actions) by a stated margin within 400k steps.
+
+Configuration: the paper's MPE settings (n_envs 20 × rollout_len 200, 5 actor and 5 critic
+epochs, lr 5e-4, clip 0.2, entropy 0.01) with a smaller 64×64 network, 400k steps (100
+iterations), seed 0, and 256 evaluation episodes so that an evaluation is precise.
+
+Calibration (2-core machine; initial → final eval return, improvement), seeds 0 and 1:
+    clip_happo  −71.9 → −60.2 (+11.7)   −72.2 → −59.2 (+13.0)
+    happo       −71.9 → −56.4 (+15.5)   −72.2 → −57.8 (+14.4)
+    mappo       −71.9 → −57.2 (+14.7)   −72.5 → −59.6 (+12.9)
+    ippo        −71.9 → −52.8 (+19.1)   −72.2 → −60.5 (+11.7)
+and seed 0 again after the learner's keys were re-split (collect/learn refactor): clip_happo
++12.2, happo +13.5, mappo +15.0, ippo +14.2.
+Noise: the untrained evaluation over six seeds spans −71.6 … −74.5 (std 1.0), and after one
+iteration (4k steps) the change ranges from −2.8 to +2.2. The margin, 6, is more than twice the
+largest no-learning change and about half the smallest improvement observed (11.7).
+Each test takes about 25-35 s on this machine when it is otherwise idle, 12-20 s of it
+compilation.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from lvmarl.config import build
+from lvmarl.training.config import TrainConfig
+from lvmarl.training.loop import train
+
+MARGIN = 6.0
+LEARNING = dict(
+    env="mpe/simple_spread",
+    action_space="continuous",
+    seed=0,
+    total_steps=400_000,
+    n_envs=20,
+    rollout_len=200,
+    hidden=(64, 64),
+    eval_interval=0,
+    eval_episodes=256,
+    log_interval=25,
+    progress=False,
+)
+
+
+@pytest.mark.learning
+@pytest.mark.parametrize("algo", ["clip_happo", "happo", "mappo", "ippo"])
+def test_improves_on_simple_spread(algo, tmp_path):
+    config = build(TrainConfig, dict(LEARNING, algo=algo, out=str(tmp_path / "run")))
+    summary = train(config)
+    initial = summary["initial_eval_return"][0]
+    final = summary["final_eval_return"][0]
+    assert final - initial >= MARGIN, (
+        f"{algo}: eval return {initial:.2f} -> {final:.2f} "
+        f"(improvement {final - initial:.2f} < margin {MARGIN})"
+    )

@@ -1,0 +1,305 @@
+"""The training iteration and the run outputs, on MPE with tiny configurations.
+
+Compilation dominates here (tens of seconds per program on two cores), so each distinct program
+is built once: one full run through ``loop.train`` (two seeds) serves the output, determinism
+and replay checks, and every other algorithm and task is smoke-tested by jitting
+``Learner.iteration`` alone (no evaluation program). The replay and the second identical run
+hit the session's compilation cache (tests/conftest.py).
+"""
+
+from __future__ import annotations
+
+import csv
+import importlib
+import json
+import math
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+import yaml
+
+from lvmarl import cli
+from lvmarl.algorithms import ALGORITHMS
+from lvmarl.config import build
+from lvmarl.training.config import TrainConfig
+from lvmarl.training.learner import Learner
+from lvmarl.training.loop import make_task, train
+
+TINY = dict(n_envs=4, rollout_len=25, hidden=(16, 16), ppo_epochs=1, critic_epochs=1)
+BASE_ALGO = "clip_happo"
+# 4 iterations of 100 steps in chunks of 2, evaluated after iterations 2 and 4
+BASE = dict(
+    TINY,
+    algo=BASE_ALGO,
+    env="mpe/simple_spread",
+    seeds=2,
+    seed=3,
+    total_steps=400,
+    log_interval=2,
+    eval_interval=2,
+    eval_episodes=4,
+    progress=False,
+)
+NUM_AGENTS = 3
+REQUIRED_SUMMARY = (
+    "algo",
+    "env",
+    "seeds",
+    "env_steps",
+    "wall_seconds",
+    "compile_seconds",
+    "sps",
+    "final_eval_return",
+    "final_eval_return_mean",
+)
+TIME_KEYS = ("wall_seconds", "compile_seconds", "sps")
+
+
+def has_trpo_step() -> bool:
+    try:
+        module = importlib.import_module("lvmarl.algorithms.trpo")
+    except ImportError:
+        return False
+    return hasattr(module, "make_trpo_step")
+
+
+def read_rows(path: Path) -> list[dict[str, str]]:
+    with path.open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.fixture(scope="module")
+def base_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("base") / "run"
+    config = build(TrainConfig, dict(BASE, out=str(out)))
+    summary = train(config)
+    return out, summary
+
+
+# -- outputs --------------------------------------------------------------------------------
+
+
+def test_run_folder_holds_config_metrics_summary(base_run):
+    out, summary = base_run
+    assert sorted(p.name for p in out.iterdir()) == ["config.yaml", "metrics.csv", "summary.json"]
+    saved = yaml.safe_load((out / "config.yaml").read_text())
+    assert saved["algo"] == BASE_ALGO and saved["seeds"] == 2 and saved["out"] == str(out)
+    assert saved["hidden"] == [16, 16]
+    assert json.loads((out / "summary.json").read_text()) == summary
+
+
+def test_metrics_columns(base_run):
+    out, _ = base_run
+    rows = read_rows(out / "metrics.csv")
+    columns = set(rows[0])
+    required = {"env_steps", "seed", "train_return", "eval_return"}
+    required |= {f"adv_var_pos_{k}" for k in range(NUM_AGENTS)}
+    assert required <= columns, sorted(required - columns)
+    assert f"adv_var_pos_{NUM_AGENTS}" not in columns
+    for row in rows:
+        assert math.isfinite(float(row["train_return"]))
+        for k in range(NUM_AGENTS):
+            assert float(row[f"adv_var_pos_{k}"]) >= 0.0
+        # position 0 trains with weight 1 on normalized advantages: variance ≈ 1
+        assert float(row["adv_var_pos_0"]) == pytest.approx(1.0, abs=1e-3)
+        # clip_happo: the weight min(M, 1) never exceeds 1
+        for k in range(NUM_AGENTS):
+            assert float(row[f"weight_max_pos_{k}"]) <= 1.0 + 1e-6
+        assert sorted(int(row[f"order_pos_{k}"]) for k in range(NUM_AGENTS)) == [0, 1, 2]
+
+
+def test_rows_for_both_seeds_and_eval_only_where_evaluated(base_run):
+    out, summary = base_run
+    rows = read_rows(out / "metrics.csv")
+    assert [(int(r["seed"]), int(r["iteration"])) for r in rows] == [
+        (3, 1),
+        (3, 2),
+        (4, 1),
+        (4, 2),
+        (3, 3),
+        (3, 4),
+        (4, 3),
+        (4, 4),
+    ]
+    for row in rows:
+        assert int(row["env_steps"]) == 100 * int(row["iteration"])
+        evaluated = int(row["iteration"]) in (2, 4)
+        assert (row["eval_return"] != "") == evaluated, row
+    final = {int(r["seed"]): float(r["eval_return"]) for r in rows if r["iteration"] == "4"}
+    np.testing.assert_allclose([final[3], final[4]], summary["final_eval_return"], rtol=1e-6)
+    # the two seeds are different runs
+    by_seed = {s: [r["train_return"] for r in rows if int(r["seed"]) == s] for s in (3, 4)}
+    assert by_seed[3] != by_seed[4]
+
+
+def test_summary_fields(base_run):
+    _, summary = base_run
+    for key in REQUIRED_SUMMARY:
+        assert key in summary, key
+    assert summary["algo"] == BASE_ALGO and summary["env"] == "mpe/simple_spread"
+    assert summary["seeds"] == [3, 4]
+    assert summary["env_steps"] == 400
+    assert isinstance(summary["final_eval_return"], list) and len(summary["final_eval_return"]) == 2
+    assert summary["final_eval_return_mean"] == pytest.approx(
+        np.mean(summary["final_eval_return"]), rel=1e-6
+    )
+    assert summary["wall_seconds"] > 0 and summary["compile_seconds"] > 0 and summary["sps"] > 0
+    assert [h["iteration"] for h in summary["eval_history"]] == [0, 2, 4]
+
+
+# -- determinism and replay -----------------------------------------------------------------
+
+
+def summary_without_times(summary: dict) -> dict:
+    out = {k: v for k, v in summary.items() if k not in TIME_KEYS}
+    out["config"] = {k: v for k, v in summary["config"].items() if k != "out"}
+    return out
+
+
+def test_same_seed_gives_identical_metrics(base_run, tmp_path):
+    out, summary = base_run
+    again = tmp_path / "again"
+    second = train(build(TrainConfig, dict(BASE, out=str(again))))
+    assert (again / "metrics.csv").read_text() == (out / "metrics.csv").read_text()
+    assert summary_without_times(second) == summary_without_times(summary)
+
+
+def test_cli_replay_from_config_yaml(base_run, tmp_path, capsys):
+    out, summary = base_run
+    replay = tmp_path / "replay"
+    code = cli.main(["train", f"config={out / 'config.yaml'}", f"out={replay}"])
+    assert code == 0, capsys.readouterr().err
+    assert (replay / "metrics.csv").read_text() == (out / "metrics.csv").read_text()
+    first = yaml.safe_load((out / "config.yaml").read_text())
+    second = yaml.safe_load((replay / "config.yaml").read_text())
+    assert second.pop("out") == str(replay)
+    first.pop("out")
+    assert first == second
+    replayed = json.loads((replay / "summary.json").read_text())
+    assert replayed["final_eval_return"] == summary["final_eval_return"]
+    assert "results:" in capsys.readouterr().out
+
+
+# -- every algorithm, one compiled iteration at a time --------------------------------------
+
+
+def iterate(values: dict, count: int = 2):
+    """Jit ``Learner.iteration`` for one seed and run it ``count`` times."""
+    config = build(TrainConfig, dict(TINY, total_steps=100 * count, progress=False, **values))
+    task = make_task(config)
+    learner = Learner(config, task)
+    states = [jax.jit(learner.init)(jax.random.PRNGKey(0))]
+    step = jax.jit(learner.iteration)
+    metrics = []
+    for _ in range(count):
+        state, m = step(states[-1])
+        states.append(state)
+        metrics.append(jax.device_get(m))
+    return task, learner, jax.device_get(states), metrics
+
+
+def changed(before, after) -> bool:
+    return any(
+        not np.array_equal(a, b)
+        for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(after), strict=True)
+    )
+
+
+def check_iteration(task, learner, states, metrics):
+    """What every algorithm's iteration must satisfy."""
+    n = task.num_agents
+    for i, m in enumerate(metrics):
+        for name, value in m.items():
+            assert np.all(np.isfinite(value)), f"iteration {i}: {name} = {value}"
+        assert int(m["env_steps"]) == 100 * (i + 1)
+        # rollout_len 25 = the episode length: each of the 4 envs ends one episode
+        assert float(m["episodes"]) == 4.0
+        assert sorted(m["order_pos"].tolist()) == list(range(n))
+        assert m["adv_variance_pos"].shape == (n,)
+        assert m["weight_mean_pos"][0] == 1.0 and m["factor_mean_pos"][0] == 1.0
+    for before, after in zip(states[:-1], states[1:], strict=True):
+        for p in range(learner.num_actor_sets):
+            old, new = (jax.tree.map(lambda x, p=p: x[p], s.actor_params) for s in (before, after))
+            assert changed(old, new), f"actor set {p} did not move"
+        assert changed(before.critic_params, after.critic_params)
+    assert np.all(states[-1].value_norm.debiasing_term > 0)
+
+
+SMOKE_ALGOS = [
+    pytest.param(
+        name,
+        marks=pytest.mark.skipif(
+            ALGORITHMS[name].trust_region == "trpo" and not has_trpo_step(),
+            reason="lvmarl.algorithms.trpo has no make_trpo_step yet",
+        ),
+    )
+    for name in ALGORITHMS
+    if name != BASE_ALGO  # trained end to end by base_run
+]
+
+
+@pytest.mark.parametrize("algo", SMOKE_ALGOS)
+def test_algorithm_iteration_on_simple_spread(algo):
+    spec = ALGORITHMS[algo]
+    task, learner, states, metrics = iterate(dict(algo=algo, env="mpe/simple_spread"))
+    check_iteration(task, learner, states, metrics)
+    n = task.num_agents
+    leading = {x.shape[0] for x in jax.tree.leaves(states[0].actor_params)}
+    assert leading == {1 if spec.share_actor else n}
+    critics = {x.shape[0] for x in jax.tree.leaves(states[0].critic_params)}
+    assert critics == {n if spec.critic == "local" else 1}
+    for m in metrics:
+        if spec.update == "simultaneous":
+            np.testing.assert_array_equal(m["weight_max_pos"], np.ones(n))
+            np.testing.assert_array_equal(m["order_pos"], np.arange(n))
+        elif spec.weight == "raw":
+            np.testing.assert_allclose(m["weight_max_pos"], m["factor_max_pos"], rtol=1e-6)
+        else:
+            assert np.all(m["weight_max_pos"] <= 1.0)
+        assert m["adv_variance_pos"][0] == pytest.approx(1.0, abs=1e-3)
+
+
+def test_speaker_listener_continuous_pads_observations_and_actions():
+    task, learner, states, metrics = iterate(dict(algo="happo", env="mpe/simple_speaker_listener"))
+    check_iteration(task, learner, states, metrics)
+    assert task.agent_action_sizes == (3, 5) and task.agent_obs_dims == (3, 11)
+    assert task.action_dim == 5 and task.obs_dim == 11
+    # In the first iteration (one epoch, one minibatch) the entropy is measured before any
+    # update, at σ = 0.5·sigmoid(1) in every real dimension: padded dimensions must not count.
+    sigma = 0.5 / (1.0 + np.exp(-1.0))
+    per_dim = 0.5 + 0.5 * np.log(2 * np.pi) + np.log(sigma)
+    np.testing.assert_allclose(metrics[0]["entropy_agent"], [3 * per_dim, 5 * per_dim], rtol=1e-5)
+
+
+def test_speaker_listener_discrete_masks_padded_actions():
+    task, learner, states, metrics = iterate(
+        dict(algo="mappo", env="mpe/simple_speaker_listener", action_space="discrete")
+    )
+    check_iteration(task, learner, states, metrics)
+    assert task.discrete and task.agent_action_sizes == (3, 5)
+    # Near-uniform initial policies (head gain 0.01) over each agent's own actions: the speaker's
+    # two padded actions are unavailable, so its entropy is log 3, not log 5. The shared actor's
+    # metrics pool both agents, so both report the pooled mean (log 3 + log 5) / 2.
+    np.testing.assert_allclose(metrics[0]["entropy_agent"], (np.log(3) + np.log(5)) / 2, rtol=1e-3)
+    dist = learner.policy(
+        jax.tree.map(lambda x: x[0], states[-1].actor_params),
+        states[-1].observation.obs[:, 0],
+        states[-1].observation.action_mask[:, 0],
+    )
+    probs = np.asarray(dist.probs())
+    assert np.all(probs[:, 3:] == 0.0)  # the speaker never picks a padded action
+    np.testing.assert_allclose(
+        np.asarray(dist.entropy()), np.log(3), rtol=2e-2
+    )  # after two small updates
+
+
+def test_learner_builds_every_registered_algorithm():
+    """Every registered algorithm has a spec the Learner can wire (no compilation)."""
+    task = make_task(build(TrainConfig, dict(TINY, total_steps=100)))
+    for name in ALGORITHMS:
+        if ALGORITHMS[name].trust_region == "trpo" and not has_trpo_step():
+            continue
+        learner = Learner(build(TrainConfig, dict(TINY, algo=name, total_steps=100)), task)
+        assert learner.num_actor_sets == (1 if ALGORITHMS[name].share_actor else 3)
