@@ -189,7 +189,7 @@ def test_sequential_updates_each_agent_once_in_place():
 
 def test_simultaneous_update_weight_one_and_per_agent_normalization():
     params, opt_state, data = fake_problem()
-    update = jax.jit(functools.partial(simultaneous_update, fake_step, False))
+    update = jax.jit(functools.partial(simultaneous_update, fake_step, False, 0))
     new_params, new_opt, metrics = jax.device_get(
         update(params, opt_state, data, jax.random.PRNGKey(0), 0.1)
     )
@@ -206,7 +206,7 @@ def test_simultaneous_update_weight_one_and_per_agent_normalization():
     # shared: one parameter set, one step on all agents' samples pooled
     shared_params = jax.tree.map(lambda x: x[:1], params)
     shared_opt = jax.tree.map(lambda x: x[:1], opt_state)
-    update = jax.jit(functools.partial(simultaneous_update, fake_step_scalar_metrics, True))
+    update = jax.jit(functools.partial(simultaneous_update, fake_step_scalar_metrics, True, 0))
     new_params, new_opt, metrics = jax.device_get(
         update(shared_params, shared_opt, data, jax.random.PRNGKey(0), 0.1)
     )

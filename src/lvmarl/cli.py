@@ -96,6 +96,7 @@ def _list() -> int:
     from lvmarl.algorithms.registry import ALGORITHMS
     from lvmarl.envs.registry import available
 
+    environments = available()
     print("algorithms:")
     for name, spec in ALGORITHMS.items():
         print(
@@ -103,7 +104,7 @@ def _list() -> int:
             f"weight={spec.weight} critic={spec.critic} shared={spec.share_actor}"
         )
     print("environments:")
-    for name in available():
+    for name in environments:
         print(f"  {name}")
     return 0
 

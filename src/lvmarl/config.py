@@ -9,6 +9,7 @@ message names the key, the bad value and what is valid.
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from collections.abc import Iterable, Mapping
@@ -106,6 +107,8 @@ def _check(field: dataclasses.Field, value: Any) -> None:
     for item in values:
         if item is None or isinstance(item, bool | str):
             continue
+        if isinstance(item, float) and not math.isfinite(item):
+            raise ConfigError(f"{key} must be a finite number, got {item}")
         if "gt" in meta and not item > meta["gt"]:
             raise ConfigError(f"{key} must be > {meta['gt']}, got {item}")
         if "min" in meta and not item >= meta["min"]:

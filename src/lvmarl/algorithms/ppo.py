@@ -80,7 +80,7 @@ def make_ppo_step(
             (_, metrics), grads = grad_fn(params, apply, mb, mb_weight, clip, entropy_coef)
             updates, opt_state = optimizer.update(grads, opt_state, params)
             params = apply_updates(params, updates, lr)
-            metrics["grad_norm"] = optax.global_norm(grads)
+            metrics["grad_norm"] = optax.tree.norm(grads)
             metrics["adv_variance"] = masked_variance(mb_weight * mb.advantage, mb.active)
             return (params, opt_state), metrics
 

@@ -132,12 +132,15 @@ def trpo_step(
     backtrack_coef: float,
     accept_ratio: float,
     cg_residual_tol: float = 1e-10,
+    evaluate_all: bool = True,
 ) -> tuple[Any, TRPOInfo]:
     """One TRPO step on any parameter pytree.
 
     surrogate_fn: params -> [] surrogate to maximize; kl_fn: params -> [] mean KL(π_old ‖ π_params)
     with π_old fixed at ``params``. Returns the new parameters (exactly ``params`` when no
-    line-search candidate is accepted) and a ``TRPOInfo``.
+    line-search candidate is accepted) and a ``TRPOInfo``. ``evaluate_all`` evaluates every
+    line-search candidate (for diagnostics); otherwise the search stops at the first accepted
+    one, with the same result, and reports NaN for the candidates it did not try.
     """
     flat_old, unravel = ravel_pytree(params)
 
@@ -161,15 +164,38 @@ def trpo_step(
 
     fractions = backtrack_coef ** jnp.arange(ls_steps, dtype=flat_old.dtype)
     candidates = flat_old + fractions[:, None] * full_step
-    candidate_surrogate, candidate_kl = jax.vmap(lambda f: (surrogate_flat(f), kl_flat(f)))(
-        candidates
-    )
+
+    def evaluate(flat):
+        return surrogate_flat(flat), kl_flat(flat)
+
+    def acceptable(surrogate, kl, fraction):
+        improvement = surrogate - surrogate_initial
+        return (
+            (kl < kl_threshold)
+            & (improvement / (expected * fraction) > accept_ratio)
+            & (improvement > 0)
+        )
+
+    if evaluate_all:
+        candidate_surrogate, candidate_kl = jax.vmap(evaluate)(candidates)
+    else:
+        # Try the candidates in order and stop at the first accepted one (usually the full
+        # step): one network evaluation instead of ``ls_steps``. Untried entries stay NaN.
+        def untried(carry):
+            k, _, _, done = carry
+            return (k < ls_steps) & ~done
+
+        def try_next(carry):
+            k, surrogates, kls, _ = carry
+            surrogate, kl = evaluate(candidates[k])
+            done = acceptable(surrogate, kl, fractions[k])
+            return k + 1, surrogates.at[k].set(surrogate), kls.at[k].set(kl), done
+
+        nan = jnp.full((ls_steps,), jnp.nan, flat_old.dtype)
+        init = (jnp.zeros((), jnp.int32), nan, nan, jnp.zeros((), bool))
+        _, candidate_surrogate, candidate_kl, _ = jax.lax.while_loop(untried, try_next, init)
     improvement = candidate_surrogate - surrogate_initial
-    ok = (
-        (candidate_kl < kl_threshold)
-        & (improvement / (expected * fractions) > accept_ratio)
-        & (improvement > 0)
-    )
+    ok = acceptable(candidate_surrogate, candidate_kl, fractions)
     accepted = ok.any()
     first = jnp.argmax(ok)
     iteration = jnp.where(accepted, first, ls_steps).astype(jnp.int32)
@@ -279,6 +305,7 @@ def make_trpo_step(
             ls_steps=ls_steps,
             backtrack_coef=backtrack_coef,
             accept_ratio=accept_ratio,
+            evaluate_all=False,
         )
         dist = apply(new_params, batch.obs, batch.action_mask)
         surrogate, log_ratio = _surrogate_and_log_ratio(dist, batch, weight)

@@ -19,6 +19,7 @@ from lvmarl.algorithms.registry import ALGORITHMS
 from lvmarl.algorithms.types import ActorBatch
 from lvmarl.envs.base import Observation, Task
 from lvmarl.networks.mlp import Actor, Critic
+from lvmarl.training.batching import default_batch, map_leading
 from lvmarl.training.config import TrainConfig
 from lvmarl.training.rollout import Transition, evaluate, rollout
 from lvmarl.training.schemes import sequential_update, simultaneous_update
@@ -26,26 +27,6 @@ from lvmarl.training.state import TrainState
 
 # Metrics reported per update position (the paper's diagnostics) rather than per agent.
 AGENT_METRICS = ("policy_loss", "entropy", "clip_fraction", "approx_kl", "grad_norm")
-
-
-def map_over_leading_axis(fn, args: tuple) -> Any:
-    """``vmap`` over a leading axis, except that an axis of size 1 is squeezed: XLA's CPU
-    backend runs batched matmuls with a batch of one several times slower than plain ones."""
-    if jax.tree.leaves(args)[0].shape[0] == 1:
-        out = fn(*jax.tree.map(lambda x: x[0], args))
-        return jax.tree.map(lambda x: x[None], out)
-    return jax.vmap(fn)(*args)
-
-
-def map_seeds(fn, args: tuple, batch: int) -> Any:
-    """Apply ``fn`` to every seed [S, ...]: ``batch`` seeds at a time side by side (``vmap``),
-    the batches one after another inside the compiled program; 0 means all seeds at once."""
-    seeds = jax.tree.leaves(args)[0].shape[0]
-    if batch == 0 or batch >= seeds:
-        return map_over_leading_axis(fn, args)
-    if batch == 1:
-        return jax.lax.map(lambda a: fn(*a), args)
-    return jax.lax.map(lambda a: fn(*a), args, batch_size=batch)
 
 
 class Collected(NamedTuple):
@@ -86,7 +67,8 @@ class Learner:
         self.actor_step = self._make_actor_step()
         self.update_seed_batch = config.update_seed_batch
         if self.update_seed_batch is None:
-            self.update_seed_batch = 1 if jax.default_backend() == "cpu" else 0
+            self.update_seed_batch = default_batch()
+        self.agent_batch = default_batch()
 
     # -- networks ---------------------------------------------------------------------------
 
@@ -174,7 +156,7 @@ class Learner:
     def _values(self, state: TrainState, observation: Observation) -> jax.Array:
         """Denormalized values [..., C] of every critic on its own input."""
         inputs = jnp.moveaxis(self.critic_inputs(observation), -2, 0)  # [C, ..., D]
-        values = map_over_leading_axis(self.value, (state.critic_params, inputs))
+        values = map_leading(self.value, (state.critic_params, inputs))
         if self.config.use_value_norm:
             values = jax.vmap(value_norm.denormalize)(state.value_norm, values)
         values = jnp.moveaxis(values, 0, -1)
@@ -243,7 +225,7 @@ class Learner:
 
         keys = jax.random.split(key, self.num_critics)
         args = (state.critic_params, state.critic_opt_state, state.value_norm, batch, keys)
-        params, opt_state, norm, losses = map_over_leading_axis(train_one, args)
+        params, opt_state, norm, losses = map_leading(train_one, args, self.agent_batch)
         return params, opt_state, norm, losses.mean()
 
     def collect(self, state: TrainState) -> tuple[TrainState, Collected]:
@@ -309,6 +291,7 @@ class Learner:
             actor_params, actor_opt, actor_metrics = simultaneous_update(
                 self.actor_step,
                 self.spec.share_actor,
+                self.agent_batch,
                 state.actor_params,
                 state.actor_opt_state,
                 data,
@@ -379,8 +362,8 @@ class Learner:
         """``iterations`` iterations of every seed [S, ...]; metrics [S, iterations, ...]."""
 
         def one_iteration(states, _):
-            states, collected = map_over_leading_axis(self.collect, (states,))
-            return map_seeds(self.learn, (states, collected), self.update_seed_batch)
+            states, collected = map_leading(self.collect, (states,))
+            return map_leading(self.learn, (states, collected), self.update_seed_batch)
 
         states, metrics = jax.lax.scan(one_iteration, states, None, length=iterations)
         return states, jax.tree.map(lambda m: jnp.swapaxes(m, 0, 1), metrics)
@@ -414,7 +397,7 @@ class Learner:
             )
             return returns.mean()
 
-        return map_over_leading_axis(one, (states, keys))
+        return map_leading(one, (states, keys))
 
     def compile_evaluate(self, states: TrainState, keys: jax.Array):
         return jax.jit(self.evaluate_seeds).lower(states, keys).compile()

@@ -18,6 +18,7 @@ from lvmarl.algorithms.ppo import PolicyApply
 from lvmarl.algorithms.registry import WeightKind
 from lvmarl.algorithms.types import ActorBatch, ActorStep, masked_mean, normalize_advantages
 from lvmarl.algorithms.weights import previous_agents_weight
+from lvmarl.training.batching import map_leading
 
 
 def _take(tree: Any, index: jax.Array) -> Any:
@@ -83,6 +84,7 @@ def sequential_update(
 def simultaneous_update(
     step: ActorStep,
     shared: bool,
+    agent_batch: int,
     params: Any,
     opt_state: Any,
     data: ActorBatch,
@@ -92,7 +94,8 @@ def simultaneous_update(
     """Every agent's step with weight 1 on the same rollout.
 
     shared: params/opt_state have a leading axis of size 1 and train on all agents' samples
-    pooled; otherwise a leading [N] axis, one independent step per agent. Metrics: [N] by agent.
+    pooled; otherwise a leading [N] axis, one independent step per agent, ``agent_batch`` agents
+    side by side (``batching.map_leading``). Metrics: [N] by agent.
     """
     num_agents = data.advantage.shape[0]
     data = data._replace(advantage=jax.vmap(normalize_advantages)(data.advantage, data.active))
@@ -108,8 +111,10 @@ def simultaneous_update(
     else:
         weight = jnp.ones_like(data.advantage)
         keys = jax.random.split(key, num_agents)
-        params, opt_state, metrics = jax.vmap(step, in_axes=(0, 0, 0, 0, 0, None))(
-            params, opt_state, data, weight, keys, learning_rate
+        params, opt_state, metrics = map_leading(
+            lambda p, o, d, w, k: step(p, o, d, w, k, learning_rate),
+            (params, opt_state, data, weight, keys),
+            agent_batch,
         )
     ones = jnp.ones((num_agents,), jnp.float32)
     metrics.update(
