@@ -151,6 +151,16 @@ def test_fisher_vector_product_matches_dense_hessian(discrete):
             )
             hessian = jax.hessian(kl_flat)(ravel_pytree(params)[0])
             results[kind] = (fvp(v), hessian @ v + 0.1 * v, hessian)
+
+            def kl_of_outputs(dist, kind=kind):
+                if discrete:  # as make_trpo_step does: log-probs treated as logits
+                    dist = Categorical(jax.nn.log_softmax(dist.log_probs, axis=-1))
+                return trpo.policy_kl(old, dist, kind).mean()
+
+            gauss_newton = trpo.gauss_newton_vector_product(
+                lambda p: apply(p, batch.obs, batch.action_mask), kl_of_outputs, params, 0.1
+            )
+            results[kind + "_gauss_newton"] = (gauss_newton(v), hessian @ v + 0.1 * v, hessian)
         if not discrete:
             return results, None, None
         jac = jax.jacfwd(lambda f: apply(unravel(f), batch.obs, batch.action_mask).log_probs)
@@ -159,6 +169,7 @@ def test_fisher_vector_product_matches_dense_hessian(discrete):
     results, jac, probs = products(params, batch, v)
     for fvp, dense, _ in results.values():
         np.testing.assert_allclose(fvp, dense, atol=1e-4 * np.abs(dense).max())
+    assert len(results) == 2 * len(trpo.KL_KINDS)
     true_hessian, reference_hessian = results["true"][2], results["reference"][2]
     if not discrete:
         np.testing.assert_array_equal(true_hessian, reference_hessian)

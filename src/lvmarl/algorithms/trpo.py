@@ -120,6 +120,32 @@ def fisher_vector_product(
     return lambda v: hvp(v) + damping * v
 
 
+def gauss_newton_vector_product(
+    output_fn: Callable[[Any], Any],
+    kl_of_outputs: Callable[[Any], jax.Array],
+    params: Any,
+    damping: float,
+) -> Callable[[jax.Array], jax.Array]:
+    """The same damped product as ``fisher_vector_product``, as J^T H_out J v.
+
+    output_fn: params -> the network's distribution parameters (a pytree, e.g. [B, D] means);
+    kl_of_outputs: those outputs -> [] mean KL(π_old ‖ ·), with zero gradient at the old outputs.
+    Where that gradient is zero the Hessian of the KL through the network is exactly
+    J^T H_out J (the term with the network's own curvature vanishes), so one forward-mode and
+    one reverse-mode pass through the network replace the forward-over-reverse pass.
+    """
+    flat, unravel = ravel_pytree(params)
+    outputs, jacobian = jax.linearize(lambda f: output_fn(unravel(f)), flat)
+    jacobian_transpose = jax.linear_transpose(jacobian, flat)
+    _, output_hessian = jax.linearize(jax.grad(kl_of_outputs), outputs)
+
+    def product(v):
+        (jtv,) = jacobian_transpose(output_hessian(jacobian(v)))
+        return jtv + damping * v
+
+    return product
+
+
 def trpo_step(
     params: Any,
     surrogate_fn: Callable[[Any], jax.Array],
@@ -133,14 +159,17 @@ def trpo_step(
     accept_ratio: float,
     cg_residual_tol: float = 1e-10,
     evaluate_all: bool = True,
+    fisher_product: Callable[[jax.Array], jax.Array] | None = None,
 ) -> tuple[Any, TRPOInfo]:
     """One TRPO step on any parameter pytree.
 
     surrogate_fn: params -> [] surrogate to maximize; kl_fn: params -> [] mean KL(π_old ‖ π_params)
     with π_old fixed at ``params``. Returns the new parameters (exactly ``params`` when no
-    line-search candidate is accepted) and a ``TRPOInfo``. ``evaluate_all`` evaluates every
-    line-search candidate (for diagnostics); otherwise the search stops at the first accepted
-    one, with the same result, and reports NaN for the candidates it did not try.
+    line-search candidate is accepted) and a ``TRPOInfo``. ``fisher_product``, if given, is the
+    damped product to use instead of the Hessian-vector product of ``kl_fn``.
+    ``evaluate_all`` evaluates every line-search candidate (for diagnostics); otherwise the
+    search stops at the first accepted one, with the same result, and reports NaN for the
+    candidates it did not try.
     """
     flat_old, unravel = ravel_pytree(params)
 
@@ -151,7 +180,7 @@ def trpo_step(
         return kl_fn(unravel(flat))
 
     surrogate_initial, g = jax.value_and_grad(surrogate_flat)(flat_old)
-    fvp = fisher_vector_product(kl_fn, params, cg_damping)
+    fvp = fisher_product or fisher_vector_product(kl_fn, params, cg_damping)
     s, cg_info = conjugate_gradient(fvp, g, cg_iters, cg_residual_tol)
     shs = jnp.dot(s, fvp(s))
     # s = 0 (a zero gradient) gives shs = 0: take no step rather than 0·inf
@@ -292,8 +321,18 @@ def make_trpo_step(
         del key, lr
         old = jax.lax.stop_gradient(apply(params, batch.obs, batch.action_mask))
 
+        def kl_of_outputs(dist):
+            # Re-normalizing categorical log-probs treats them as logits, whose KL gradient
+            # is zero at the old policy (that of the log-probs themselves is not).
+            if isinstance(dist, Categorical):
+                dist = Categorical(jax.nn.log_softmax(dist.log_probs, axis=-1))
+            return policy_kl(old, dist, kl).mean()
+
+        def outputs(p):
+            return apply(p, batch.obs, batch.action_mask)
+
         def mean_kl(p):
-            return policy_kl(old, apply(p, batch.obs, batch.action_mask), kl).mean()
+            return kl_of_outputs(outputs(p))
 
         new_params, info = trpo_step(
             params,
@@ -306,6 +345,7 @@ def make_trpo_step(
             backtrack_coef=backtrack_coef,
             accept_ratio=accept_ratio,
             evaluate_all=False,
+            fisher_product=gauss_newton_vector_product(outputs, kl_of_outputs, params, cg_damping),
         )
         dist = apply(new_params, batch.obs, batch.action_mask)
         surrogate, log_ratio = _surrogate_and_log_ratio(dist, batch, weight)
