@@ -1,4 +1,4 @@
-"""Short learning tests: each PPO-family algorithm must improve its deterministic evaluation
+"""Short learning tests: each algorithm must improve its deterministic evaluation
 return on MPE simple_spread (continuous actions) by a stated margin within 400k steps.
 
 Configuration: the paper's MPE settings (n_envs 20 × rollout_len 200, 5 actor and 5 critic
@@ -11,10 +11,12 @@ Calibration (2-core machine; initial → final eval return, improvement), seeds 
     mappo       −71.9 → −57.2 (+14.7)   −72.5 → −59.6 (+12.9)
     ippo        −71.9 → −52.8 (+19.1)   −72.2 → −60.5 (+11.7)
 and seed 0 again after the learner's keys were re-split (collect/learn refactor): clip_happo
-+12.2, happo +13.5, mappo +15.0, ippo +14.2.
++12.2, happo +13.5, mappo +15.0, ippo +14.2. The TRPO pair (δ 0.005, the MPE preset):
+    clip_hatrpo −71.9 → −61.9 (+9.9)    −72.2 → −60.3 (+11.9)
+    hatrpo      −71.9 → −62.3 (+9.6)    −72.2 → −59.8 (+12.4)
 Noise: the untrained evaluation over six seeds spans −71.6 … −74.5 (std 1.0), and after one
 iteration (4k steps) the change ranges from −2.8 to +2.2. The margin, 6, is more than twice the
-largest no-learning change and about half the smallest improvement observed (11.7).
+largest no-learning change and clearly below the smallest improvement observed (9.6).
 Each test takes about 25-35 s on this machine when it is otherwise idle, 12-20 s of it
 compilation.
 """
@@ -44,7 +46,7 @@ LEARNING = dict(
 
 
 @pytest.mark.learning
-@pytest.mark.parametrize("algo", ["clip_happo", "happo", "mappo", "ippo"])
+@pytest.mark.parametrize("algo", ["clip_happo", "happo", "mappo", "ippo", "clip_hatrpo", "hatrpo"])
 def test_improves_on_simple_spread(algo, tmp_path):
     config = build(TrainConfig, dict(LEARNING, algo=algo, out=str(tmp_path / "run")))
     summary = train(config)
