@@ -4,7 +4,6 @@ passes over the batch in ``num_minibatches`` shuffled minibatches."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -12,10 +11,7 @@ import jax.numpy as jnp
 import optax
 
 from lvmarl.algorithms.minibatches import minibatch_mean, run_epochs
-from lvmarl.algorithms.types import ActorBatch, masked_mean, masked_variance
-
-# (params, obs [B, D], action_mask [B, A]) -> distribution over [B] samples
-PolicyApply = Callable[[Any, jax.Array, jax.Array], Any]
+from lvmarl.algorithms.types import ActorBatch, PolicyApply, masked_mean, masked_variance
 
 
 def ppo_loss(

@@ -15,8 +15,7 @@ import jax
 import jax.numpy as jnp
 from jax.flatten_util import ravel_pytree
 
-from lvmarl.algorithms.ppo import PolicyApply
-from lvmarl.algorithms.types import ActorBatch, ActorStep, masked_mean, masked_variance
+from lvmarl.algorithms.types import ActorBatch, ActorStep, PolicyApply, masked_mean, masked_variance
 from lvmarl.networks.distributions import Categorical, Gaussian
 
 KLKind = Literal["true", "reference"]

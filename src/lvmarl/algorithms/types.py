@@ -7,6 +7,9 @@ from typing import Any, NamedTuple
 
 import jax
 
+# (params, obs [B, D], action_mask [B, A]) -> a distribution over the B samples
+PolicyApply = Callable[[Any, jax.Array, jax.Array], Any]
+
 
 class ActorBatch(NamedTuple):
     """One agent's (or one shared policy's) training samples, B of them.
@@ -32,10 +35,12 @@ ActorStep = Callable[
 
 
 def masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
+    """Σ mask·x / Σ mask over all entries (x, mask: same shape, mask 0/1) -> []."""
     return (x * mask).sum() / jax.numpy.maximum(mask.sum(), 1.0)
 
 
 def masked_variance(x: jax.Array, mask: jax.Array) -> jax.Array:
+    """Population variance of x over the entries where mask is 1 -> []."""
     mean = masked_mean(x, mask)
     return masked_mean((x - mean) ** 2, mask)
 

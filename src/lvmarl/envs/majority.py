@@ -22,7 +22,6 @@ from jaxmarl.environments.multi_agent_env import (
     State,
 )
 from jaxmarl.environments.spaces import Box, Discrete
-from jaxtyping import PRNGKeyArray
 
 OBS_DIM = 1
 N_ACTIONS = 2
@@ -40,14 +39,14 @@ class MajorityEnv(MultiAgentEnv):
         self.action_spaces = {a: Discrete(N_ACTIONS) for a in self.agents}
 
     @partial(jax.jit, static_argnums=(0,))
-    def reset(self, key: PRNGKeyArray) -> tuple[Observations, State]:
+    def reset(self, key: jax.Array) -> tuple[Observations, State]:
         """Observations {agent: [1]} and a fresh state (done False, step 0)."""
         state = State(done=jnp.array(False), step=jnp.array(0, dtype=jnp.int32))
         return self.get_obs(state), state
 
     @partial(jax.jit, static_argnums=(0,))
     def step_env(
-        self, key: PRNGKeyArray, state: State, actions: Actions
+        self, key: jax.Array, state: State, actions: Actions
     ) -> tuple[Observations, State, Rewards, Dones, Infos]:
         """Score the joint action {agent: int []}; rewards are scalars, every done is True."""
         chosen = jnp.stack([jnp.asarray(actions[a]) for a in self.agents])

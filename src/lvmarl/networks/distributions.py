@@ -89,7 +89,8 @@ class Categorical(NamedTuple):
         return -(self.probs() * self.log_probs).sum(-1)
 
     def kl(self, other: Categorical) -> jax.Array:
-        """The true KL(self ‖ other) [...] (not the reference's approximation, see docs)."""
+        """The true KL(self ‖ other) [...]; docs/algorithms.md compares it with the reference's
+        approximation used in TRPO."""
         return (self.probs() * (self.log_probs - other.log_probs)).sum(-1)
 
     def sample(self, key: jax.Array) -> jax.Array:

@@ -14,9 +14,14 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from lvmarl.algorithms.ppo import PolicyApply
 from lvmarl.algorithms.registry import WeightKind
-from lvmarl.algorithms.types import ActorBatch, ActorStep, masked_mean, normalize_advantages
+from lvmarl.algorithms.types import (
+    ActorBatch,
+    ActorStep,
+    PolicyApply,
+    masked_mean,
+    normalize_advantages,
+)
 from lvmarl.algorithms.weights import previous_agents_weight
 from lvmarl.training.batching import map_leading
 
