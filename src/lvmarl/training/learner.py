@@ -1,6 +1,7 @@
 """The compiled training iteration: rollout, GAE and every update, in one function of the
 ``TrainState``. ``Learner`` wires the configuration's choices (algorithm, task, networks) into
-pure functions; the host loop (``loop.py``) only calls ``init``, ``run_chunk`` and ``evaluate``.
+pure functions; the host loop (``loop.py``) only calls ``init_seeds``, ``compile_chunk`` and
+``compile_evaluate``.
 """
 
 from __future__ import annotations
@@ -45,7 +46,8 @@ def _stack(trees: list[Any]) -> Any:
 
 
 class Learner:
-    """Pure functions for one seed; vmap them over seeds."""
+    """``init``, ``collect``, ``learn`` and ``iteration`` are pure functions of one seed's state;
+    ``run_chunk`` maps them over the seeds (``batching.map_leading``)."""
 
     def __init__(self, config: TrainConfig, task: Task):
         self.config = config
