@@ -32,13 +32,21 @@ AGENT_METRICS = ("policy_loss", "entropy", "clip_fraction", "approx_kl", "grad_n
 
 class Collected(NamedTuple):
     """One iteration's rollout with its advantages: transitions [T, E, ...]; values,
-    advantages, returns: [T, E, C] (denormalized); key: the key of the updates."""
+    advantages, returns: [T, E, C] (denormalized); critic_outputs: [T, E, C], the critics'
+    own predictions (normalized units with ValueNorm); key: the key of the updates."""
 
     transitions: Transition
     values: jax.Array
+    critic_outputs: jax.Array
     advantages: jax.Array
     returns: jax.Array
     key: jax.Array
+
+
+def _item_major(x: jax.Array) -> jax.Array:
+    """[T, E, K, ...] -> [K, T*E, ...]: one row of samples per agent (or per critic)."""
+    x = jnp.moveaxis(x, 2, 0)
+    return x.reshape((x.shape[0], -1) + x.shape[3:])
 
 
 def _stack(trees: list[Any]) -> Any:
@@ -155,14 +163,15 @@ class Learner:
 
     # -- one iteration ----------------------------------------------------------------------
 
-    def _values(self, state: TrainState, observation: Observation) -> jax.Array:
-        """Denormalized values [..., C] of every critic on its own input."""
+    def _values(self, state: TrainState, observation: Observation) -> tuple[jax.Array, jax.Array]:
+        """The critics' outputs and the denormalized values, both [..., C], each critic on its
+        own input."""
         inputs = jnp.moveaxis(self.critic_inputs(observation), -2, 0)  # [C, ..., D]
-        values = map_leading(self.value, (state.critic_params, inputs))
+        outputs = map_leading(self.value, (state.critic_params, inputs))
+        values = outputs
         if self.config.use_value_norm:
-            values = jax.vmap(value_norm.denormalize)(state.value_norm, values)
-        values = jnp.moveaxis(values, 0, -1)
-        return values
+            values = jax.vmap(value_norm.denormalize)(state.value_norm, outputs)
+        return jnp.moveaxis(outputs, 0, -1), jnp.moveaxis(values, 0, -1)
 
     def _learning_rates(self, iteration: jax.Array) -> tuple[jax.Array, jax.Array]:
         c = self.config
@@ -174,22 +183,18 @@ class Learner:
     def _actor_data(self, transitions: Transition, advantages: jax.Array) -> ActorBatch:
         """Agent-major samples [N, T·E, ...]; advantages: [T, E, N]."""
 
-        def agent_major(x):  # [T, E, N, ...] -> [N, T*E, ...]
-            x = jnp.moveaxis(x, 2, 0)
-            return x.reshape((x.shape[0], -1) + x.shape[3:])
-
         obs = transitions.observation
         return ActorBatch(
-            obs=agent_major(obs.obs),
-            action_mask=agent_major(obs.action_mask),
-            actions=agent_major(transitions.actions),
-            old_log_prob=agent_major(transitions.log_prob),
-            advantage=agent_major(advantages),
-            active=agent_major(obs.active),
+            obs=_item_major(obs.obs),
+            action_mask=_item_major(obs.action_mask),
+            actions=_item_major(transitions.actions),
+            old_log_prob=_item_major(transitions.log_prob),
+            advantage=_item_major(advantages),
+            active=_item_major(obs.active),
         )
 
     def _critic_update(self, state: TrainState, batch: CriticBatch, key: jax.Array, lr):
-        """Train each critic (vmapped over C) for ``critic_epochs`` × ``critic_minibatches``.
+        """Train each critic (mapped over C) for ``critic_epochs`` × ``critic_minibatches``.
 
         batch: inputs [C, B, D], old_values [C, B] (normalized units), returns [C, B] (raw).
         """
@@ -244,8 +249,8 @@ class Learner:
             c.rollout_len,
         )
         # Advantages and targets, on denormalized values, one channel per critic: [T, E, C].
-        values = self._values(state, tr.observation)
-        next_values = self._values(state, tr.final_observation)
+        critic_outputs, values = self._values(state, tr.observation)
+        _, next_values = self._values(state, tr.final_observation)
         returns = gae(
             jnp.broadcast_to(tr.reward[..., None], values.shape),
             values,
@@ -262,7 +267,9 @@ class Learner:
             key=key,
             env_steps=state.env_steps + c.batch_size,
         )
-        return state, Collected(tr, values, returns.advantages, returns.returns, key_learn)
+        return state, Collected(
+            tr, values, critic_outputs, returns.advantages, returns.returns, key_learn
+        )
 
     def learn(self, state: TrainState, collected: Collected):
         """Update every actor (by the algorithm's scheme), then the critics."""
@@ -301,19 +308,10 @@ class Learner:
                 actor_lr,
             )
 
-        def channel_major(x):  # [T, E, C, ...] -> [C, T*E, ...]
-            x = jnp.moveaxis(x, 2, 0)
-            return x.reshape((x.shape[0], -1) + x.shape[3:])
-
-        old_values = values
-        if c.use_value_norm:
-            old_values = jax.vmap(value_norm.normalize, in_axes=(0, 2), out_axes=2)(
-                state.value_norm, values
-            )
         critic_batch = CriticBatch(
-            inputs=channel_major(self.critic_inputs(tr.observation)),
-            old_values=channel_major(old_values),
-            returns=channel_major(collected.returns),
+            inputs=_item_major(self.critic_inputs(tr.observation)),
+            old_values=_item_major(collected.critic_outputs),
+            returns=_item_major(collected.returns),
         )
         critic_params, critic_opt, norm, critic_loss = self._critic_update(
             state, critic_batch, key_critic, critic_lr
