@@ -17,6 +17,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from lvmarl.algorithms import value_norm
 from lvmarl.algorithms.critic import CriticBatch, normalized_targets, value_loss
@@ -258,15 +259,22 @@ class Learner:
     def init(self, key: jax.Array) -> LearnerState:
         """A fresh learner state of one seed (the same key also seeds ``init_rollout``).
 
-        Each network is initialised by one compiled program called once per parameter set,
-        so the compile time does not grow with the number of agents.
+        One compiled program; each network's parameter sets are made by a loop over their
+        keys, so the compile time does not grow with the number of agents.
         """
+        return self._init_program(key)
+
+    @functools.cached_property
+    def _init_program(self):
+        return jax.jit(self._fresh_state)
+
+    def _fresh_state(self, key: jax.Array) -> LearnerState:
         key, key_actor, key_critic, _ = jax.random.split(key, 4)
-        actor_params = _stack(
-            [self._init_actor(k) for k in jax.random.split(key_actor, self.num_actor_sets)]
+        actor_params = jax.lax.map(
+            self._init_actor, jax.random.split(key_actor, self.num_actor_sets)
         )
-        critic_params = _stack(
-            [self._init_critic(k) for k in jax.random.split(key_critic, self.num_critics)]
+        critic_params = jax.lax.map(
+            self._init_critic, jax.random.split(key_critic, self.num_critics)
         )
         return LearnerState(
             actor_params=actor_params,
@@ -653,7 +661,9 @@ class Learner:
         Seeds are initialised one by one and stacked: a compiled, vmapped initialisation (its
         batched QR decompositions for the orthogonal init) hangs on XLA's CPU backend.
         """
-        return _stack([self.init(key) for key in keys])
+        # stacked on the host: an eager jnp.stack would compile one program per leaf shape
+        states = [jax.device_get(self.init(key)) for key in keys]
+        return jax.device_put(jax.tree.map(lambda *xs: np.stack(xs), *states))
 
     def init_rollout_seeds(self, keys: jax.Array) -> RolloutState:
         """The JAX environments of every seed key [S, 2]."""
