@@ -113,27 +113,37 @@ def _roofline(samples: int, sizes: list[int], epochs: int, repeats: int) -> floa
     return _timed(jax.jit(products), weights, x, repeats=repeats)
 
 
-def measure(name: str, algo: str, repeats: int, n_envs: int, rollout_len: int) -> dict:
-    """In this process: compile one iteration, then time its parts."""
+def measure(
+    name: str, algo: str, repeats: int, n_envs: int, rollout_len: int, preset: bool = False
+) -> dict:
+    """In this process: compile one iteration, then time its parts. ``preset``: the task's own
+    preset for ``algo`` (network, epochs, minibatches, recurrence, rollout size) instead of the
+    MPE paper setting."""
     import jax
 
-    from lvmarl.algorithms.critic import CriticBatch
     from lvmarl.training.config import make_config
     from lvmarl.training.learner import Learner
 
     env = name if "/" in name else "mpe/simple_spread"
-    config = make_config(
-        algo=algo,
-        env=env,
-        n_envs=n_envs,
-        rollout_len=rollout_len,
-        hidden=(128, 128),
-        ppo_epochs=5,
-        num_minibatches=1,
-        critic_epochs=5,
-        total_steps=n_envs * rollout_len,
-        progress=False,
-    )
+    if preset:
+        config = make_config(algo=algo, env=env, progress=False)
+        config = make_config(
+            algo=algo, env=env, total_steps=config.n_envs * config.rollout_len, progress=False
+        )
+    else:
+        config = make_config(
+            algo=algo,
+            env=env,
+            n_envs=n_envs,
+            rollout_len=rollout_len,
+            hidden=(128, 128),
+            ppo_epochs=5,
+            num_minibatches=1,
+            critic_epochs=5,
+            total_steps=n_envs * rollout_len,
+            progress=False,
+        )
+    n_envs, rollout_len = config.n_envs, config.rollout_len
     task = _task(name, config)
     learner = Learner(config, task)
     key = jax.random.PRNGKey(0)
@@ -153,11 +163,7 @@ def measure(name: str, algo: str, repeats: int, n_envs: int, rollout_len: int) -
 
     def critic_only(state, trajectory):
         critic_outputs, _, _, returns = learner.advantages(state, trajectory)
-        batch = CriticBatch(
-            inputs=learner._critic_major(learner.critic_inputs(trajectory.observation)),
-            old_values=learner._critic_major(critic_outputs),
-            returns=learner._critic_major(returns),
-        )
+        batch = learner.critic_batch(trajectory, critic_outputs, returns)
         _, critic_lr = learner._learning_rates(state.iteration)
         return learner._critic_update(state, batch, jax.random.PRNGKey(1), critic_lr)
 
@@ -170,11 +176,16 @@ def measure(name: str, algo: str, repeats: int, n_envs: int, rollout_len: int) -
     t_actors = max(t_update - t_values - t_critic, 0.0)
     n = task.num_agents
     samples = n_envs * rollout_len
-    sizes = [task.obs_dim, 128, 128, task.action_dim]
+    sizes = [task.obs_dim, *config.hidden, task.action_dim]
     roofline = _roofline(samples, sizes, config.ppo_epochs, repeats)
     return {
         "task": name,
         "algo": algo,
+        "setting": "preset" if preset else "mpe_paper",
+        "hidden": list(config.hidden),
+        "recurrent": config.recurrent,
+        "ppo_epochs": config.ppo_epochs,
+        "num_minibatches": config.num_minibatches,
         "agents": n,
         "obs_dim": task.obs_dim,
         "action_dim": task.action_dim,
@@ -208,17 +219,24 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--n-envs", type=int, default=20)
     parser.add_argument("--rollout-len", type=int, default=200)
+    parser.add_argument(
+        "--preset",
+        action="store_true",
+        help="each task's own preset for --algo (e.g. the paper's SMAC settings for smax/...)",
+    )
     parser.add_argument("--one", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.one:
-        result = measure(args.one, args.algo, args.repeats, args.n_envs, args.rollout_len)
+        result = measure(
+            args.one, args.algo, args.repeats, args.n_envs, args.rollout_len, args.preset
+        )
         print(json.dumps(result))
         return
     results = []
     for name in args.tasks.split(","):
         command = [sys.executable, __file__, "--one", name, "--algo", args.algo]
         command += ["--repeats", str(args.repeats), "--n-envs", str(args.n_envs)]
-        command += ["--rollout-len", str(args.rollout_len)]
+        command += ["--rollout-len", str(args.rollout_len)] + (["--preset"] if args.preset else [])
         done = subprocess.run(command, capture_output=True, text=True, env=os.environ.copy())
         if done.returncode:
             results.append({"task": name, "error": done.stderr.strip().splitlines()[-1:]})

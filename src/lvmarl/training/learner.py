@@ -519,6 +519,26 @@ class Learner:
         )
         return critic_outputs, values, estimate.advantages, estimate.returns
 
+    def critic_batch(
+        self, trajectory: Transition, critic_outputs: jax.Array, returns: jax.Array
+    ) -> CriticBatch:
+        """The critics' training data from a trajectory [T, E, ...] and its critic outputs and
+        returns [T, E, V] (``advantages``): samples critic-major, in chunks when recurrent."""
+        inputs = self.critic_inputs(trajectory.observation)
+        if self.recurrent:
+            length = self.config.chunk_length
+            tr = trajectory
+            return CriticBatch(
+                inputs=self._critic_chunks(inputs, tr.critic_hidden, tr.start, length),
+                old_values=self._critic_chunked(critic_outputs, length),
+                returns=self._critic_chunked(returns, length),
+            )
+        return CriticBatch(
+            inputs=self._critic_major(inputs),
+            old_values=self._critic_major(critic_outputs),
+            returns=self._critic_major(returns),
+        )
+
     def update(self, state: LearnerState, trajectory: Transition):
         """One iteration's learning from one seed's trajectory [T, E, ...]: values and GAE,
         every actor (by the algorithm's scheme), then the critics.
@@ -543,22 +563,8 @@ class Learner:
             state.actor_params, state.actor_opt_state, data, order, key_actor, actor_lr
         )
 
-        if self.recurrent:
-            length = c.chunk_length
-            inputs = self.critic_inputs(tr.observation)
-            critic_batch = CriticBatch(
-                inputs=self._critic_chunks(inputs, tr.critic_hidden, tr.start, length),
-                old_values=self._critic_chunked(critic_outputs, length),
-                returns=self._critic_chunked(returns, length),
-            )
-        else:
-            critic_batch = CriticBatch(
-                inputs=self._critic_major(self.critic_inputs(tr.observation)),
-                old_values=self._critic_major(critic_outputs),
-                returns=self._critic_major(returns),
-            )
         critic_params, critic_opt, norm, critic_loss = self._critic_update(
-            state, critic_batch, key_critic, critic_lr
+            state, self.critic_batch(tr, critic_outputs, returns), key_critic, critic_lr
         )
 
         env_steps = state.env_steps + tr.reward.size
