@@ -9,9 +9,15 @@ For each task (a fresh subprocess each, so that compile time and peak memory are
   ``actors`` (every agent's update by the algorithm's scheme: the whole update less the other
   two parts) and ``critic``;
 - ``roofline_actor_per_agent``: the bare matrix multiplications of one agent's PPO update at
-  the same shapes (per epoch, the MLP's forward and backward products on every sample, plus the
-  forward pass for the next agent's factor), a bound this CPU cannot beat; ``actor_per_agent``
-  is the measured actor time divided by N, and their ratio is the fraction of the bound reached.
+  the same shapes (per epoch, the MLP's forward and backward products on every sample, plus one
+  forward pass for the next agent's factor); ``actor_per_agent`` is the measured actor time
+  divided by N, and their ratio is the fraction of the bound reached. The bound is approximate:
+  it counts the factor's forward pass in every epoch (the update makes it once, so the ratio can
+  exceed 1) and leaves out GRUs (no bound for recurrent networks).
+
+``--preset``: each task's own preset for ``--algo`` (the paper's SMAC settings for ``smax/...``:
+network, recurrence, epochs, minibatches and rollout size) instead of the MPE paper setting;
+``--n-envs`` and ``--rollout-len`` are then ignored.
 
 At the end, the least-squares slope of the actor time in N (ms per agent) and the compile
 time's range over the tasks.
@@ -126,9 +132,10 @@ def measure(
 
     env = name if "/" in name else "mpe/simple_spread"
     if preset:
-        config = make_config(algo=algo, env=env, progress=False)
+        # the preset's rollout size first, then a configuration of one iteration of it
+        size = make_config(algo=algo, env=env, progress=False)
         config = make_config(
-            algo=algo, env=env, total_steps=config.n_envs * config.rollout_len, progress=False
+            algo=algo, env=env, total_steps=size.n_envs * size.rollout_len, progress=False
         )
     else:
         config = make_config(
@@ -222,7 +229,8 @@ def main() -> None:
     parser.add_argument(
         "--preset",
         action="store_true",
-        help="each task's own preset for --algo (e.g. the paper's SMAC settings for smax/...)",
+        help="each task's own preset for --algo (the paper's SMAC settings for smax/...); "
+        "ignores --n-envs and --rollout-len",
     )
     parser.add_argument("--one", help=argparse.SUPPRESS)
     args = parser.parse_args()
