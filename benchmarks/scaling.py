@@ -49,8 +49,8 @@ def _task(name: str, config):
     from lvmarl.envs import make
 
     if name.startswith("spread:"):
-        from jaxmarl.environments.mpe import SimpleSpreadMPE
         from jaxmarl.environments.mpe.default_params import CONTINUOUS_ACT
+        from jaxmarl.environments.mpe.simple_spread import SimpleSpreadMPE
 
         from lvmarl.envs.jaxmarl_adapter import JaxMarlTask
         from lvmarl.envs.mpe import MPE_EPISODE_LENGTH

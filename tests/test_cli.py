@@ -244,6 +244,21 @@ def test_console_script_error_prints_nothing_on_stdout(tmp_path):
     assert not out.exists() and not (tmp_path / "runs").exists()
 
 
+def test_bad_key_is_refused_before_jax_is_imported(tmp_path):
+    """A typo costs a fraction of a second, not JAX's import."""
+    script = (
+        "import sys\n"
+        "from lvmarl.cli import main\n"
+        "code = main(['train', 'lrr=0.1'])\n"
+        "print(code, 'jax' in sys.modules)\n"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, cwd=tmp_path, timeout=60
+    )
+    assert result.stdout.split() == ["2", "False"], result.stderr
+    assert_one_line_error(result.stderr, "'lrr'", "valid keys:")
+
+
 @pytest.mark.slow  # a fresh interpreter importing every task family
 def test_console_script_list_prints_only_its_own_lines(tmp_path):
     result = run_cli(["list"], tmp_path)

@@ -75,12 +75,15 @@ def _train_config(argv: Sequence[str]):
 
 
 def _train(argv: Sequence[str]) -> int:
-    from lvmarl.training.loop import make_task, prepare_out_dir, train
-
     if any(token.startswith("resume=") for token in argv):
         return _resume(argv)
     try:
         config = _train_config(argv)
+    except ValueError as error:  # checked before JAX is imported: a bad key fails at once
+        return _error(str(error))
+    from lvmarl.training.loop import make_task, prepare_out_dir, train
+
+    try:
         task = make_task(config)
         config, out = prepare_out_dir(config)
     except ValueError as error:  # ConfigError included

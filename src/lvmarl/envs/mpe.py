@@ -4,12 +4,10 @@ every agent's observation."""
 
 from __future__ import annotations
 
-from jaxmarl.environments.mpe import (
-    SimpleReferenceMPE,
-    SimpleSpeakerListenerMPE,
-    SimpleSpreadMPE,
-)
 from jaxmarl.environments.mpe.default_params import CONTINUOUS_ACT, DISCRETE_ACT
+from jaxmarl.environments.mpe.simple_reference import SimpleReferenceMPE
+from jaxmarl.environments.mpe.simple_speaker_listener import SimpleSpeakerListenerMPE
+from jaxmarl.environments.mpe.simple_spread import SimpleSpreadMPE
 
 from lvmarl.envs.jaxmarl_adapter import JaxMarlTask
 

@@ -271,9 +271,9 @@ def make_config(values: Mapping[str, Any] | None = None, /, **keys: Any) -> Trai
     ``make_config(algo="clip_happo", env="mpe/simple_reference")`` has ``ppo_epochs=10``, as
     ``lvmarl train algo=clip_happo env=mpe/simple_reference`` does. Raises ``ConfigError``.
     """
-    from lvmarl.envs import make
-
     config = build(TrainConfig, {**(values or {}), **keys})
+    from lvmarl.envs import make  # after the keys are checked: it imports JAX
+
     try:
         task = make(config.env, **task_options(config))
     except ConfigError:
