@@ -11,7 +11,8 @@ A persistent XLA compilation cache private to this session (a fresh temporary fo
 by the workers, removed at exit): tests that build the same program twice, such as a run and its
 replay, compile it once. A cache hit returns the executable a fresh compilation would produce,
 so results are unchanged; only programs that take over a second to compile are stored. A cache
-folder chosen by the user (``JAX_COMPILATION_CACHE_DIR``) is left alone.
+folder chosen by the user (``JAX_COMPILATION_CACHE_DIR``) is left alone. The program store is
+off.
 """
 
 from __future__ import annotations
@@ -31,6 +32,10 @@ if not os.environ.get("JAX_COMPILATION_CACHE_DIR") and not jax.config.jax_compil
         os.environ[_SESSION_CACHE] = tempfile.mkdtemp(prefix="lvmarl-tests-xla-cache-")
         atexit.register(shutil.rmtree, os.environ[_SESSION_CACHE], ignore_errors=True)
     jax.config.update("jax_compilation_cache_dir", os.environ[_SESSION_CACHE])
+
+# Tests patch lvmarl's functions, which the program store's key cannot see
+# (training/program_store.py); its own tests turn it back on.
+os.environ["LVMARL_PROGRAM_STORE"] = "off"
 
 
 def pytest_configure(config):

@@ -88,7 +88,7 @@ def _train(argv: Sequence[str]) -> int:
         config, out = prepare_out_dir(config)
     except ValueError as error:  # ConfigError included
         return _error(str(error))
-    return _report(train(config, out, task), out)
+    return _report(train(config, out, task, store_programs=True), out)
 
 
 @dataclass(frozen=True)
@@ -122,7 +122,7 @@ def _resume(argv: Sequence[str]) -> int:
         return _error(str(error))
     if resume.state is None:
         print(f"{options.resume}: no checkpoint yet; starting again from iteration 0")
-    return _report(train(config, resume=resume), resume.run_dir)
+    return _report(train(config, resume=resume, store_programs=True), resume.run_dir)
 
 
 def _report(summary: dict, out) -> int:

@@ -36,6 +36,8 @@ def check_no_obs_options(name: str, obs_mode: str = "default", obsk: int = 1) ->
 
 
 def register(name: str, factory: Callable[..., Task]) -> None:
+    if name.startswith("smax/"):
+        _register_smax()  # so that a built-in map's name is refused here, not later
     if name in _REGISTRY:
         raise ValueError(f"environment {name!r} is already registered")
     _REGISTRY[name] = factory
@@ -54,12 +56,32 @@ def register_family(pattern: str, factory: Callable[..., Task]) -> None:
 
 def available() -> tuple[str, ...]:
     _register_builtin()
+    _register_smax()
     return tuple(sorted(_REGISTRY)) + tuple(sorted(_FAMILIES))
 
 
-def is_known(name: str) -> bool:
-    _register_builtin()
+def _registered(name: str) -> bool:
     return name in _REGISTRY or name in _UNAVAILABLE or _family(name) is not None
+
+
+def _lookup(name: str) -> bool:
+    """Whether ``name`` is registered, registering the built-in tasks first (the SMAX maps only
+    when the name is not found without them: listing them imports jaxmarl's SMAX, 0.7 s)."""
+    _register_builtin()
+    if not _registered(name):
+        _register_smax()
+    return _registered(name)
+
+
+def is_known(name: str) -> bool:
+    return _lookup(name)
+
+
+def is_builtin(name: str) -> bool:
+    """Whether ``name`` is one of lvmarl's own tasks (not registered by a user)."""
+    _lookup(name)
+    family = _family(name)
+    return name in _BUILTIN_NAMES or (family is not None and family[0] in _BUILTIN_FAMILIES)
 
 
 def _family(name: str) -> tuple[Callable[..., Task], str] | None:
@@ -72,7 +94,7 @@ def _family(name: str) -> tuple[Callable[..., Task], str] | None:
 
 def make(name: str, **options: Any) -> Task:
     """Build the task ``name``; an unknown name raises ValueError listing the valid ones."""
-    _register_builtin()
+    _lookup(name)
     if name in _UNAVAILABLE:
         raise ValueError(_UNAVAILABLE[name])
     if name in _REGISTRY:
@@ -85,6 +107,9 @@ def make(name: str, **options: Any) -> Task:
 
 
 _BUILTIN_DONE = False
+_SMAX_DONE = False
+_BUILTIN_NAMES: set[str] = set()
+_BUILTIN_FAMILIES: set[Callable[..., Task]] = set()
 
 
 def _register_builtin() -> None:
@@ -92,6 +117,13 @@ def _register_builtin() -> None:
     if _BUILTIN_DONE:
         return
     _BUILTIN_DONE = True
+    before = set(_REGISTRY) | set(_UNAVAILABLE)
+    _register_builtin_tasks()
+    _BUILTIN_NAMES.update((set(_REGISTRY) | set(_UNAVAILABLE)) - before)
+    _BUILTIN_FAMILIES.update(_FAMILIES.values())
+
+
+def _register_builtin_tasks() -> None:
     from lvmarl.envs import mpe
 
     for scenario in mpe.SCENARIOS:
@@ -102,10 +134,13 @@ def _register_builtin() -> None:
     register_family("majority/<2N>", _majority_factory)
     register_family("mamujoco/<Task>-<conf>", _mamujoco_factory)
     register("pettingzoo/mpe2_simple_spread", _mpe2_simple_spread_factory)
-    _register_smax()
 
 
 def _register_smax() -> None:
+    global _SMAX_DONE
+    if _SMAX_DONE:
+        return
+    _SMAX_DONE = True
     from lvmarl.envs import smax
 
     for map_name in smax.maps():
@@ -113,8 +148,10 @@ def _register_smax() -> None:
             f"smax/{map_name}",
             lambda map_name=map_name, **options: smax.make_smax(map_name, **options),
         )
+        _BUILTIN_NAMES.add(f"smax/{map_name}")
     for map_name, reason in smax.UNAVAILABLE.items():
         register_unavailable(f"smax/{map_name}", reason)
+        _BUILTIN_NAMES.add(f"smax/{map_name}")
 
 
 def _majority_factory(suffix: str, **options: Any) -> Task:

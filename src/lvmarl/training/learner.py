@@ -31,6 +31,7 @@ from lvmarl.networks.mlp import Actor, Critic
 from lvmarl.training.batching import default_batch, map_leading
 from lvmarl.training.config import TrainConfig
 from lvmarl.training.host import rollout_key
+from lvmarl.training.program_store import ProgramStore, compile_program
 from lvmarl.training.rollout import (
     Evaluation,
     Transition,
@@ -116,6 +117,9 @@ class Learner:
         self.critic_optimizer = make_optimizer(config.max_grad_norm, config.adam_eps)
         self.actor_step = self._make_actor_step()
         self.update_seed_batch = config.update_seed_batch
+        # Where the compiled entry points keep their lowered programs between runs (set by
+        # ``train`` for ``lvmarl train``; training/program_store.py); None: traced every time.
+        self.programs: ProgramStore | None = None
         self.agent_batch = default_batch()
         self.actor_scheme = make_actor_scheme(
             self.spec,
@@ -262,11 +266,15 @@ class Learner:
         One compiled program; each network's parameter sets are made by a loop over their
         keys, so the compile time does not grow with the number of agents.
         """
+        if isinstance(key, jax.core.Tracer):  # inside another program (jax.eval_shape, say)
+            return self._fresh_state(key)
         return self._init_program(key)
 
     @functools.cached_property
     def _init_program(self):
-        return jax.jit(self._fresh_state)
+        if self.programs is None:
+            return jax.jit(self._fresh_state)
+        return compile_program(self.programs, "init", self._fresh_state, jax.random.PRNGKey(0))
 
     def _fresh_state(self, key: jax.Array) -> LearnerState:
         key, key_actor, key_critic, _ = jax.random.split(key, 4)
@@ -637,16 +645,16 @@ class Learner:
         """Compile ``run_chunk`` ahead of time (so compile time is measured apart). The input
         states stay valid (no buffer donation): the loop keeps them as every seed's last good
         state until the chunk's numbers are checked."""
-        fn = jax.jit(self.run_chunk, static_argnums=(2,))
-        compiled = fn.lower(states, rollout_states, iterations).compile()
-        return lambda s, r: compiled(s, r)
+
+        def chunk(states, rollout_states):
+            return self.run_chunk(states, rollout_states, iterations)
+
+        return compile_program(self.programs, f"chunk{iterations}", chunk, states, rollout_states)
 
     def compile_update(self, states: LearnerState, trajectories: Transition):
         """Compile ``update_seeds`` for trajectories of the given shapes (host tasks); the input
         states stay valid, as in ``compile_chunk``."""
-        fn = jax.jit(self.update_seeds)
-        compiled = fn.lower(states, trajectories).compile()
-        return lambda s, t: compiled(s, t)
+        return compile_program(self.programs, "update", self.update_seeds, states, trajectories)
 
     def act_seeds(
         self, actor_params: Any, observation: Observation, key: jax.Array, deterministic: bool
@@ -673,7 +681,8 @@ class Learner:
 
     def init_rollout_seeds(self, keys: jax.Array) -> RolloutState:
         """The JAX environments of every seed key [S, 2]."""
-        return jax.jit(jax.vmap(self.init_rollout))(keys)
+        reset = compile_program(self.programs, "init_rollout", jax.vmap(self.init_rollout), keys)
+        return reset(keys)
 
     def evaluate_seeds(
         self,
@@ -714,8 +723,12 @@ class Learner:
     ):
         """``evaluate_seeds`` compiled for these shapes: (states, keys) -> returns [S, K] (an
         ``Evaluation`` with ``outcomes``)."""
-        fn = jax.jit(lambda s, k: self.evaluate_seeds(s, k, episodes, deterministic, outcomes))
-        return fn.lower(states, keys).compile()
+        name = f"evaluate-{episodes}-{deterministic}-{outcomes}"
+
+        def evaluate(states, keys):
+            return self.evaluate_seeds(states, keys, episodes, deterministic, outcomes)
+
+        return compile_program(self.programs, name, evaluate, states, keys)
 
 
 def eval_outcome_metrics(evaluation: Evaluation) -> dict[str, jax.Array]:

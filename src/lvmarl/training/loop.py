@@ -39,7 +39,7 @@ from lvmarl.envs.host import is_host
 from lvmarl.logging.loggers import Loggers
 from lvmarl.logging.metrics import MetricsWriter, flatten_iteration, metrics_prefix_ok, write_json
 from lvmarl.logging.progress import Progress
-from lvmarl.training import compile_cache
+from lvmarl.training import compile_cache, program_store
 from lvmarl.training.checkpoint import CheckpointError, Checkpoints, config_digest
 from lvmarl.training.config import TrainConfig, make_config, task_options, with_task
 from lvmarl.training.host import HostEvaluator, HostRollout
@@ -490,6 +490,8 @@ def train(
     out: Path | None = None,
     task: Task | None = None,
     resume: Resume | None = None,
+    *,
+    store_programs: bool = False,
 ) -> dict[str, Any]:
     """Train ``config.seeds`` seeds and write ``config.yaml``, ``metrics.csv``,
     ``summary.json`` and ``checkpoints/``; with ``resume`` (``prepare_resume``), continue the
@@ -500,13 +502,19 @@ def train(
     Returns the summary; its ``status`` is "finished", "interrupted" (SIGINT or SIGTERM; the
     signal is in ``signal``) or "stopped" (every seed stopped on non-finite numbers). The
     folder is created only after the task and algorithm are built.
+
+    ``store_programs`` keeps the traced programs of a built-in task between runs
+    (training/program_store.py; ``lvmarl train`` does): a second run of the same configuration
+    then skips tracing too. Leave it off in code that patches lvmarl's functions.
     """
     if not isinstance(config, TrainConfig):
         config = make_config(config)
     task = task if task is not None else make_task(config)
-    compile_cache.configure(config.compile_cache)
+    cache_folder = compile_cache.configure(config.compile_cache)
     config = with_task(config, task)
     learner = Learner(config, task)
+    if store_programs:
+        learner.programs = program_store.store_for(config, cache_folder)
     if resume is not None:
         out = resume.run_dir
     else:
