@@ -114,6 +114,19 @@ def test_conjugate_gradient_solves_spd_system():
     assert info.rdotr_trace.shape == (31,)
     assert info.rdotr_trace[0] == pytest.approx(float(b @ b), rel=1e-6)
     assert info.iterations < 30  # stopped on the residual, not on the bound
+    # the accumulated product is A x of the returned x (TRPO's sᵀAs needs no further product)
+    np.testing.assert_allclose(info.product, a @ np.asarray(x), rtol=1e-4, atol=1e-5)
+
+
+def test_conjugate_gradient_product_after_few_iterations():
+    """Far from converged (3 of 8 iterations) the accumulated A x still equals A x."""
+    rng = np.random.default_rng(1)
+    m = rng.normal(size=(8, 8))
+    a = (m @ m.T + 0.1 * np.eye(8)).astype(np.float32)
+    b = rng.normal(size=8).astype(np.float32)
+    x, info = trpo.conjugate_gradient(lambda v: a @ v, b, iters=3)
+    assert info.iterations == 3
+    np.testing.assert_allclose(info.product, a @ np.asarray(x), rtol=1e-5, atol=1e-5)
 
 
 def test_conjugate_gradient_stops_on_residual():

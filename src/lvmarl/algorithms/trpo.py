@@ -27,10 +27,12 @@ KL_KINDS: tuple[str, ...] = ("true", "reference")
 class CGInfo(NamedTuple):
     """iterations: [] int32, matrix-vector products used; rdotr_trace: [iters + 1], the squared
     residual before the first iteration and after each one, held at its last value once the
-    iteration stops."""
+    iteration stops; product [P]: A x of the returned x, accumulated from the products CG made
+    (x = Σ αₖpₖ, so A x = Σ αₖ A pₖ): no further product is needed for it."""
 
     iterations: jax.Array
     rdotr_trace: jax.Array
+    product: jax.Array
 
 
 class TRPOInfo(NamedTuple):
@@ -38,7 +40,8 @@ class TRPOInfo(NamedTuple):
 
     surrogate_initial []: L(θ_old).  g [P]: ∇L at θ_old.  cg_solution [P]: s ≈ (F + λI)⁻¹ g.
     cg_iterations [] and cg_rdotr_trace [cg_iters + 1]: see ``CGInfo``.
-    shs []: sᵀ(F + λI)s (HARL stores half of this under the same name).
+    shs []: sᵀ(F + λI)s, from CG's accumulated product (HARL computes it with one more
+    product, and stores half of it under the same name).
     step_size []: β = sqrt(2δ / shs).  expected_improvement []: gᵀΔ for the full step Δ = βs.
     candidate_kl, candidate_improvement, candidate_accepted [K]: mean KL, L(θ_k) − L(θ_old) and
     the acceptance test of θ_k = θ_old + coefᵏ Δ.
@@ -85,25 +88,27 @@ def conjugate_gradient(
     """
 
     def keep_going(carry):
-        i, _, _, _, rdotr, _ = carry
+        i, _, _, _, _, rdotr, _ = carry
         return (i < iters) & (rdotr >= residual_tol)
 
     def iteration(carry):
-        i, x, r, p, rdotr, trace = carry
+        i, x, ax, r, p, rdotr, trace = carry
         ap = matvec(p)
         alpha = rdotr / jnp.dot(p, ap)
         x = x + alpha * p
+        ax = ax + alpha * ap
         r = r - alpha * ap
         new_rdotr = jnp.dot(r, r)
         p = r + (new_rdotr / rdotr) * p
-        return i + 1, x, r, p, new_rdotr, trace.at[i + 1].set(new_rdotr)
+        return i + 1, x, ax, r, p, new_rdotr, trace.at[i + 1].set(new_rdotr)
 
     rdotr = jnp.dot(b, b)
     trace = jnp.zeros(iters + 1, b.dtype).at[0].set(rdotr)
-    init = (jnp.int32(0), jnp.zeros_like(b), b, b, rdotr, trace)
-    n, x, _, _, rdotr, trace = jax.lax.while_loop(keep_going, iteration, init)
+    zero = jnp.zeros_like(b)
+    init = (jnp.int32(0), zero, zero, b, b, rdotr, trace)
+    n, x, ax, _, _, rdotr, trace = jax.lax.while_loop(keep_going, iteration, init)
     trace = jnp.where(jnp.arange(iters + 1) > n, rdotr, trace)
-    return x, CGInfo(n, trace)
+    return x, CGInfo(n, trace, ax)
 
 
 def fisher_vector_product(
@@ -183,7 +188,9 @@ def trpo_step(
     surrogate_initial, g = jax.value_and_grad(surrogate_flat)(flat_old)
     fvp = fisher_product or fisher_vector_product(kl_fn, params, cg_damping)
     s, cg_info = conjugate_gradient(fvp, g, cg_iters, cg_residual_tol)
-    shs = jnp.dot(s, fvp(s))
+    # sᵀ(F + λI)s from CG's own products (the reference makes an 11th product for it): the
+    # same in exact arithmetic, a product of ~4 forward passes fewer per agent
+    shs = jnp.dot(s, cg_info.product)
     # s = 0 (a zero gradient) gives shs = 0: take no step rather than 0·inf
     positive = shs > 0
     step_size = jnp.where(
