@@ -6,7 +6,9 @@ produce, so results do not depend on the cache.
 
 ``compile_cache=default``: ``$XDG_CACHE_HOME/lvmarl/xla`` (``~/.cache/lvmarl/xla``), unless a
 cache folder was already chosen (``JAX_COMPILATION_CACHE_DIR`` or ``jax.config``), which is
-then kept; ``compile_cache=off``: no persistent cache; any other value: that folder.
+then kept; ``compile_cache=off``: no persistent cache; any other value: that folder. The same
+folder holds the program store's ``programs/`` (``program_store.py``), which ``lvmarl train``
+uses to skip tracing as well.
 """
 
 from __future__ import annotations

@@ -126,7 +126,8 @@ class TrainConfig:
     )
     compile_cache: str = field(
         "default",
-        "persistent compilation cache: default (a user cache folder), off, or a folder",
+        "persistent compilation cache, and the traced programs of lvmarl train: default (a "
+        "user cache folder), off, or a folder",
     )
     eval_interval: int = field(
         25, "evaluate every this many iterations (0: only at the end)", min=0
