@@ -61,9 +61,8 @@ def _error(message: str) -> int:
     return 2
 
 
-def _train_config(argv: Sequence[str]):
-    from lvmarl.training.config import make_config
-
+def _train_values(argv: Sequence[str]) -> dict[str, object]:
+    """The keys of ``train`` key=value ..., a ``config=`` file's first."""
     given = parse_assignments(argv)
     values: dict[str, object] = {}
     if "config" in given:
@@ -71,20 +70,27 @@ def _train_config(argv: Sequence[str]):
         # A replay writes a fresh folder unless out= is given again.
         values.pop("out", None)
     values.update(given)
-    return make_config(values)
+    return values
+
+
+def _train_config(argv: Sequence[str]):
+    from lvmarl.training.config import make_config
+
+    return make_config(_train_values(argv))
 
 
 def _train(argv: Sequence[str]) -> int:
     if any(token.startswith("resume=") for token in argv):
         return _resume(argv)
     try:
-        config = _train_config(argv)
+        from lvmarl.training.config import make_config_and_task
+
+        config, task = make_config_and_task(_train_values(argv))
     except ValueError as error:  # checked before JAX is imported: a bad key fails at once
         return _error(str(error))
-    from lvmarl.training.loop import make_task, prepare_out_dir, train
+    from lvmarl.training.loop import prepare_out_dir, train
 
     try:
-        task = make_task(config)
         config, out = prepare_out_dir(config)
     except ValueError as error:  # ConfigError included
         return _error(str(error))

@@ -272,6 +272,14 @@ def make_config(values: Mapping[str, Any] | None = None, /, **keys: Any) -> Trai
     ``make_config(algo="clip_happo", env="mpe/simple_reference")`` has ``ppo_epochs=10``, as
     ``lvmarl train algo=clip_happo env=mpe/simple_reference`` does. Raises ``ConfigError``.
     """
+    return make_config_and_task(values, **keys)[0]
+
+
+def make_config_and_task(
+    values: Mapping[str, Any] | None = None, /, **keys: Any
+) -> tuple[TrainConfig, Any]:
+    """``make_config``, and the task it was checked against (built once, not again for the
+    run)."""
     config = build(TrainConfig, {**(values or {}), **keys})
     from lvmarl.envs import make  # after the keys are checked: it imports JAX
 
@@ -285,7 +293,7 @@ def make_config(values: Mapping[str, Any] | None = None, /, **keys: Any) -> Trai
 
     if config.recurrent and is_host(task):
         raise ConfigError(f"recurrent=true needs a JAX task; env {config.env} is a host task")
-    return with_task(config, task)
+    return with_task(config, task), task
 
 
 def with_task(config: TrainConfig, task: Any) -> TrainConfig:
