@@ -19,8 +19,13 @@ For each task (a fresh subprocess each, so that compile time and peak memory are
 network, recurrence, epochs, minibatches and rollout size) instead of the MPE paper setting;
 ``--n-envs`` and ``--rollout-len`` are then ignored.
 
-At the end, the least-squares slope of the actor time in N (ms per agent) and the compile
-time's range over the tasks.
+- ``second_start_seconds``: in a further fresh process, what ``lvmarl train``'s second run of
+  the same configuration reports as ``compiled in`` (initialization, the environments' reset
+  and the chunk program, loaded from the program store and the persistent compilation cache
+  that the first process filled, in a temporary folder), without the evaluation program.
+
+At the end, the least-squares slope of the actor time in N (ms per agent) and the ranges of the
+compile time and of the second start over the tasks.
 
 Tasks: ``spread:N`` (jaxmarl's simple_spread with N agents and N landmarks, continuous
 actions), ``majority:N`` (the 2N-agent majority game of Proposition 1, ``majority/N``), or any
@@ -40,7 +45,9 @@ import resource
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 DEFAULT_TASKS = "spread:3,spread:6,spread:12,spread:24"
 
@@ -119,16 +126,13 @@ def _roofline(samples: int, sizes: list[int], epochs: int, repeats: int) -> floa
     return _timed(jax.jit(products), weights, x, repeats=repeats)
 
 
-def measure(
-    name: str, algo: str, repeats: int, n_envs: int, rollout_len: int, preset: bool = False
-) -> dict:
-    """In this process: compile one iteration, then time its parts. ``preset``: the task's own
-    preset for ``algo`` (network, epochs, minibatches, recurrence, rollout size) instead of the
-    MPE paper setting."""
-    import jax
-
+def _learner(name: str, algo: str, n_envs: int, rollout_len: int, preset: bool, store: str):
+    """The task's learner for one iteration, its programs kept in ``store`` (a folder for the
+    persistent compilation cache and the program store)."""
+    from lvmarl.training import compile_cache
     from lvmarl.training.config import make_config
     from lvmarl.training.learner import Learner
+    from lvmarl.training.program_store import FOLDER_NAME, ProgramStore
 
     env = name if "/" in name else "mpe/simple_spread"
     if preset:
@@ -150,9 +154,48 @@ def measure(
             total_steps=n_envs * rollout_len,
             progress=False,
         )
-    n_envs, rollout_len = config.n_envs, config.rollout_len
     task = _task(name, config)
     learner = Learner(config, task)
+    if store:
+        folder = compile_cache.configure(store)
+        learner.programs = ProgramStore(Path(folder) / FOLDER_NAME, f"{name} {config!r}")
+    return config, task, learner
+
+
+def second_start(
+    name: str, algo: str, n_envs: int, rollout_len: int, preset: bool, store: str
+) -> dict:
+    """In this process, after ``measure`` filled ``store``: the time to the chunk program."""
+    import jax
+
+    _, _, learner = _learner(name, algo, n_envs, rollout_len, preset, store)
+    keys = jax.random.PRNGKey(0)[None]
+    start = time.perf_counter()  # where lvmarl train's "compiled in" starts
+    states = learner.init_seeds(keys)
+    rollouts = learner.init_rollout_seeds(keys)
+    learner.compile_chunk(states, rollouts, 1)
+    return {
+        "second_start_seconds": round(time.perf_counter() - start, 2),
+        "loaded": learner.programs.loaded,
+    }
+
+
+def measure(
+    name: str,
+    algo: str,
+    repeats: int,
+    n_envs: int,
+    rollout_len: int,
+    preset: bool = False,
+    store: str = "",
+) -> dict:
+    """In this process: compile one iteration, then time its parts. ``preset``: the task's own
+    preset for ``algo`` (network, epochs, minibatches, recurrence, rollout size) instead of the
+    MPE paper setting."""
+    import jax
+
+    config, task, learner = _learner(name, algo, n_envs, rollout_len, preset, store)
+    n_envs, rollout_len = config.n_envs, config.rollout_len
     key = jax.random.PRNGKey(0)
     keys = key[None]
     states = learner.init_seeds(keys)
@@ -233,23 +276,33 @@ def main() -> None:
         "ignores --n-envs and --rollout-len",
     )
     parser.add_argument("--one", help=argparse.SUPPRESS)
+    parser.add_argument("--second", help=argparse.SUPPRESS)
+    parser.add_argument("--store", default="", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    sizes = (args.n_envs, args.rollout_len, args.preset, args.store)
     if args.one:
-        result = measure(
-            args.one, args.algo, args.repeats, args.n_envs, args.rollout_len, args.preset
-        )
-        print(json.dumps(result))
+        print(json.dumps(measure(args.one, args.algo, args.repeats, *sizes)))
+        return
+    if args.second:
+        print(json.dumps(second_start(args.second, args.algo, *sizes)))
         return
     results = []
     for name in args.tasks.split(","):
-        command = [sys.executable, __file__, "--one", name, "--algo", args.algo]
-        command += ["--repeats", str(args.repeats), "--n-envs", str(args.n_envs)]
-        command += ["--rollout-len", str(args.rollout_len)] + (["--preset"] if args.preset else [])
-        done = subprocess.run(command, capture_output=True, text=True, env=os.environ.copy())
-        if done.returncode:
-            results.append({"task": name, "error": done.stderr.strip().splitlines()[-1:]})
-        else:
-            results.append(json.loads(done.stdout.strip().splitlines()[-1]))
+        with tempfile.TemporaryDirectory(prefix="lvmarl-scaling-") as store:
+            command = [sys.executable, __file__, "--algo", args.algo, "--store", store]
+            command += ["--repeats", str(args.repeats), "--n-envs", str(args.n_envs)]
+            command += ["--rollout-len", str(args.rollout_len)]
+            command += ["--preset"] if args.preset else []
+            result: dict = {"task": name}
+            for role in ("--one", "--second"):
+                done = subprocess.run(
+                    command + [role, name], capture_output=True, text=True, env=os.environ.copy()
+                )
+                if done.returncode:
+                    result = {"task": name, "error": done.stderr.strip().splitlines()[-1:]}
+                    break
+                result.update(json.loads(done.stdout.strip().splitlines()[-1]))
+        results.append(result)
     ok = [r for r in results if "error" not in r]
     agents = [r["agents"] for r in ok]
     summary = {
@@ -260,6 +313,11 @@ def main() -> None:
         ),
         "compile_seconds_range": (
             [min(r["compile_seconds"] for r in ok), max(r["compile_seconds"] for r in ok)]
+            if ok
+            else None
+        ),
+        "second_start_seconds_range": (
+            [min(r["second_start_seconds"] for r in ok), max(r["second_start_seconds"] for r in ok)]
             if ok
             else None
         ),
