@@ -505,7 +505,8 @@ def train(
 
     ``store_programs`` keeps the traced programs of a built-in task between runs
     (training/program_store.py; ``lvmarl train`` does): a second run of the same configuration
-    then skips tracing too. Leave it off in code that patches lvmarl's functions.
+    then skips tracing too. It takes ``task`` to be the one ``config.env`` names; leave it off
+    in code that patches lvmarl's functions or passes a task of its own.
     """
     if not isinstance(config, TrainConfig):
         config = make_config(config)
