@@ -93,8 +93,11 @@ def test_store_for_only_builtin_tasks_with_a_cache(tmp_path, store_on, monkeypat
     store = store_for(config, str(tmp_path))
     assert store is not None and store.folder == tmp_path / program_store.FOLDER_NAME
     assert store_for(config, None) is None
-    # the output folder and the seed do not change the programs; the network does
-    moved = build(TrainConfig, dict(TINY, total_steps=100, out="elsewhere", seed=3))
+    # the output folder, the seed and how often to evaluate do not change the programs; the
+    # network does
+    moved = build(
+        TrainConfig, dict(TINY, total_steps=100, out="elsewhere", seed=3, eval_interval=7)
+    )
     assert store_for(moved, str(tmp_path)).identity == store.identity
     wider = build(TrainConfig, dict(TINY, total_steps=100, hidden=(32, 32)))
     assert store_for(wider, str(tmp_path)).identity != store.identity

@@ -38,9 +38,8 @@ FOLDER_NAME = "programs"
 _LIBRARIES = ("jax", "jaxlib", "jaxmarl", "flax", "optax", "chex", "numpy")
 _FORMAT = 1
 
-
-# Keys of the configuration that only the host loop reads: runs differing only in them share
-# their programs.
+# Keys of the configuration that only the host loop reads (the seed only makes the keys that the
+# programs are given): runs differing only in them share their programs.
 HOST_ONLY_KEYS = (
     "out",
     "progress",
@@ -49,6 +48,8 @@ HOST_ONLY_KEYS = (
     "seed",
     "keep_checkpoints",
     "checkpoint_interval",
+    "eval_interval",
+    "env_workers",
 )
 
 
