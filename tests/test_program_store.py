@@ -3,6 +3,7 @@ same shapes loads its lowered program instead of tracing it, and computes the sa
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from typing import NamedTuple
 
@@ -109,9 +110,13 @@ def test_store_for_refuses_a_task_of_ones_own(tmp_path, store_on):
     from lvmarl.envs import registry
 
     registry.register("mine/store_test", lambda **options: registry.make("majority/2", **options))
-    config = build(TrainConfig, dict(TINY, env="majority/2", total_steps=100))
-    assert store_for(config, str(tmp_path)) is not None
-    assert store_for(config.__class__(**{**config.__dict__, "env": "mine/store_test"}), "x") is None
+    try:
+        config = build(TrainConfig, dict(TINY, env="majority/2", total_steps=100))
+        assert store_for(config, str(tmp_path)) is not None
+        own = replace(config, env="mine/store_test")
+        assert store_for(own, str(tmp_path)) is None
+    finally:  # the registry is process-wide: other tests list its names
+        del registry._REGISTRY["mine/store_test"]
 
 
 def test_a_second_run_traces_nothing_and_repeats_the_first(tmp_path, store_on, monkeypatch):
