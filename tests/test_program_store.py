@@ -130,3 +130,20 @@ def test_a_second_run_traces_nothing_and_repeats_the_first(tmp_path, store_on, m
     assert sorted(exported) == ["chunk2", "evaluate", "init", "init_rollout"]
     first, second, without = ((out / "metrics.csv").read_text() for out in runs)
     assert first == second == without
+
+
+def test_entry_that_does_not_fit_is_traced_again_and_replaced(tmp_path, monkeypatch):
+    """An entry that reads but whose program takes other inputs (from another version, say)."""
+    exported = count_exports(monkeypatch)
+    small, large = arguments(3), arguments(4)
+    compile_program(ProgramStore(tmp_path, "i"), "f", traced_function, *large)
+    (other,) = tmp_path.glob("*.bin")
+    store = ProgramStore(tmp_path, "i")
+    target = store._path("f", *jax.tree.flatten(small))
+    target.write_bytes(other.read_bytes())
+    out = compile_program(store, "f", traced_function, *small)(*small)
+    assert exported == ["f", "f"] and store.loaded == []
+    np.testing.assert_array_equal(out.total, np.asarray(small[0]["w"]) @ small[1] + 1.0)
+    again = ProgramStore(tmp_path, "i")
+    compile_program(again, "f", traced_function, *small)
+    assert again.loaded == ["f"] and not list(tmp_path.glob("*.tmp"))

@@ -140,14 +140,16 @@ class ProgramStore:
 
         exported = export.export(jax.jit(flat))(*leaves)
         entry = {"format": _FORMAT, "program": bytes(exported.serialize()), "outputs": out_trees[0]}
+        temporary = None
         try:
             self.folder.mkdir(parents=True, exist_ok=True)
             handle, temporary = tempfile.mkstemp(dir=self.folder, suffix=".tmp")
             with os.fdopen(handle, "wb") as file:
                 file.write(pickle.dumps(entry))
             os.replace(temporary, path)
-        except OSError:
-            pass  # an unwritable store costs the next run its tracing, never this run
+        except OSError:  # an unwritable store costs the next run its tracing, never this run
+            if temporary is not None:
+                Path(temporary).unlink(missing_ok=True)
         return exported, out_trees[0]
 
     def compile(self, name: str, fn: Callable, *args: Any) -> Callable:
@@ -156,10 +158,17 @@ class ProgramStore:
         leaves, in_tree = jax.tree.flatten(args)
         path = self._path(name, leaves, in_tree)
         found = self._load(path)
+        compiled = None
         if found is not None:
-            self.loaded.append(name)
-        exported, out_tree = found or self._export(fn, leaves, in_tree, path)
-        compiled = jax.jit(exported.call).lower(*leaves).compile()
+            exported, out_tree = found
+            try:
+                compiled = jax.jit(exported.call).lower(*leaves).compile()
+                self.loaded.append(name)
+            except Exception:  # an entry that reads but does not fit: traced again, replaced
+                compiled = None
+        if compiled is None:
+            exported, out_tree = self._export(fn, leaves, in_tree, path)
+            compiled = jax.jit(exported.call).lower(*leaves).compile()
 
         def run(*call_args):
             return jax.tree.unflatten(out_tree, compiled(*jax.tree.leaves(call_args)))
