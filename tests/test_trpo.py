@@ -348,3 +348,36 @@ def test_metrics_are_scalars_with_the_ppo_keys():
     np.testing.assert_allclose(
         metrics["policy_loss"], initial - metrics["actual_improvement"], rtol=1e-4, atol=1e-6
     )
+
+
+@pytest.mark.slow  # a fresh process compiling eight programs, about 20 s
+def test_trpo_step_benchmark_prints_its_breakdown():
+    """benchmarks/trpo_step.py at tiny shapes: it runs on the current API and prints every part
+    of the step (the numbers themselves are the benchmark's, not the test's)."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).parents[1] / "benchmarks" / "trpo_step.py"
+    shapes = ["--samples", "64", "--obs", "6", "--actions", "2", "--hidden", "16,16"]
+    result = subprocess.run(
+        [sys.executable, str(script), *shapes, "--repeats", "1"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=True,
+    )
+    report = json.loads(result.stdout)
+    assert report["shapes"] == {
+        "samples": 64,
+        "obs": 6,
+        "actions": 2,
+        "hidden": [16, 16],
+        "discrete": False,
+    }
+    for name in ("step_ms", "step_cg_1_ms", "product_ms", "forward_ms", "forward_backward_ms"):
+        assert np.isfinite(report[name]) and report[name] > 0, name
+    assert set(report["dots_ms"]) == {"forward", "weight_gradient"}
+    bound = 3 * report["dots_ms"]["forward"] + report["dots_ms"]["weight_gradient"]
+    assert report["product_dots_bound_ms"] == pytest.approx(bound, abs=0.01)
