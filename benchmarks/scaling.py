@@ -24,12 +24,20 @@ network, recurrence, epochs, minibatches and rollout size) instead of the MPE pa
   and the chunk program, loaded from the program store and the persistent compilation cache
   that the first process filled, in a temporary folder), without the evaluation program.
 
+Host tasks (``mamujoco/...``, stepped from Python) are measured the same way, except that
+``rollout`` is the host loop (the simulator's steps and the compiled policy calls, as
+``lvmarl train`` runs them with ``env_workers=0``), and ``compile_seconds`` and
+``second_start_seconds`` cover what such a run compiles: the policy call and the update
+program (creating the environments is left out); ``rollout_env_step_s`` and
+``rollout_policy_s`` split the host loop into the simulator's steps and the policy calls.
+
 At the end, the least-squares slope of the actor time in N (ms per agent) and the ranges of the
 compile time and of the second start over the tasks.
 
 Tasks: ``spread:N`` (jaxmarl's simple_spread with N agents and N landmarks, continuous
 actions), ``majority:N`` (the 2N-agent majority game of Proposition 1, ``majority/N``), or any
-registered JAX task name (e.g. ``smax/3s5z_vs_3s6z``, ``smax/27m_vs_30m``).
+registered task name (e.g. ``smax/3s5z_vs_3s6z``, ``smax/27m_vs_30m``,
+``mamujoco/Humanoid-17x1``).
 
     python benchmarks/scaling.py [--tasks spread:3,spread:6,spread:12,spread:24]
         [--algo clip_happo] [--repeats 5] [--n-envs 20] [--rollout-len 200]
@@ -162,14 +170,37 @@ def _learner(name: str, algo: str, n_envs: int, rollout_len: int, preset: bool, 
     return config, task, learner
 
 
+def _host_rollout(task, learner, keys):
+    """One seed's host environments (created, not timed: building MuJoCo models is no compile)."""
+    from lvmarl.training.host import HostRollout
+
+    return HostRollout(task, learner, [0], keys, workers=0)
+
+
+def _compile_host(learner, host, states) -> None:
+    """What a host task compiles: the policy call and the update program."""
+    host.warm_up(states.actor_params)
+    learner.compile_update(states, host.trajectory_shapes())
+
+
 def second_start(
     name: str, algo: str, n_envs: int, rollout_len: int, preset: bool, store: str
 ) -> dict:
-    """In this process, after ``measure`` filled ``store``: the time to the chunk program."""
+    """In this process, after ``measure`` filled ``store``: the time to the compiled programs
+    (the chunk; for a host task, the policy call and the update)."""
     import jax
 
-    _, _, learner = _learner(name, algo, n_envs, rollout_len, preset, store)
+    from lvmarl.envs.host import is_host
+
+    _, task, learner = _learner(name, algo, n_envs, rollout_len, preset, store)
     keys = jax.random.PRNGKey(0)[None]
+    if is_host(task):
+        host = _host_rollout(task, learner, keys)
+        start = time.perf_counter()
+        _compile_host(learner, host, learner.init_seeds(keys))
+        host.close()
+        seconds = time.perf_counter() - start
+        return {"second_start_seconds": round(seconds, 2), "loaded": learner.programs.loaded}
     start = time.perf_counter()  # where lvmarl train's "compiled in" starts
     states = learner.init_seeds(keys)
     rollouts = learner.init_rollout_seeds(keys)
@@ -194,20 +225,38 @@ def measure(
     MPE paper setting."""
     import jax
 
+    from lvmarl.envs.host import is_host
+
     config, task, learner = _learner(name, algo, n_envs, rollout_len, preset, store)
     n_envs, rollout_len = config.n_envs, config.rollout_len
     key = jax.random.PRNGKey(0)
     keys = key[None]
     states = learner.init_seeds(keys)
-    rollouts = learner.init_rollout_seeds(keys)
-    start = time.perf_counter()
-    learner.compile_chunk(states, rollouts, 1)
-    compile_seconds = time.perf_counter() - start
-
     state = learner.init(key)
-    rollout_state = jax.jit(learner.init_rollout)(key)
-    rollout = jax.jit(learner.rollout)
-    _, trajectory = rollout(state, rollout_state)
+    if is_host(task):
+        # stepped from Python: the rollout is the host loop (simulator and policy calls), and
+        # the compiled program is the update
+        host = _host_rollout(task, learner, keys)
+        start = time.perf_counter()
+        _compile_host(learner, host, states)
+        compile_seconds = time.perf_counter() - start
+        trajectory = jax.tree.map(
+            lambda x: jax.numpy.asarray(x[0]), host.collect(states.actor_params)
+        )
+        t_rollout = _timed(host.collect, states.actor_params, repeats=repeats)
+        collects = repeats + 2  # the trajectory's, the warm-up's and the timed ones
+        host_split = {f"rollout_{k}_s": round(v / collects, 4) for k, v in host.seconds.items()}
+        host.close()
+    else:
+        host_split = {}
+        rollouts = learner.init_rollout_seeds(keys)
+        start = time.perf_counter()
+        learner.compile_chunk(states, rollouts, 1)
+        compile_seconds = time.perf_counter() - start
+        rollout_state = jax.jit(learner.init_rollout)(key)
+        rollout = jax.jit(learner.rollout)
+        _, trajectory = rollout(state, rollout_state)
+        t_rollout = _timed(rollout, state, rollout_state, repeats=repeats)
     update = jax.jit(learner.update)
     advantages = jax.jit(learner.advantages)
 
@@ -218,7 +267,6 @@ def measure(
         return learner._critic_update(state, batch, jax.random.PRNGKey(1), critic_lr)
 
     critic = jax.jit(critic_only)
-    t_rollout = _timed(rollout, state, rollout_state, repeats=repeats)
     t_values = _timed(advantages, state, trajectory, repeats=repeats)
     t_update = _timed(update, state, trajectory, repeats=repeats)
     # critic_only recomputes the values; its own cost is the difference
@@ -242,6 +290,7 @@ def measure(
         "samples_per_iteration": samples,
         "compile_seconds": round(compile_seconds, 2),
         "rollout_s": round(t_rollout, 4),
+        **host_split,
         "values_gae_s": round(t_values, 4),
         "actors_s": round(t_actors, 4),
         "critic_s": round(t_critic, 4),
