@@ -68,7 +68,7 @@ def _task(name: str, config):
         from jaxmarl.environments.mpe.simple_spread import SimpleSpreadMPE
 
         from lvmarl.envs.jaxmarl_adapter import JaxMarlTask
-        from lvmarl.envs.mpe import MPE_EPISODE_LENGTH
+        from lvmarl.envs.mpe import MPE_EPISODE_LENGTH, SpreadArrays
 
         n = int(name.split(":")[1])
         env = SimpleSpreadMPE(
@@ -77,7 +77,13 @@ def _task(name: str, config):
             action_type=CONTINUOUS_ACT,
             max_steps=MPE_EPISODE_LENGTH + 1,
         )
-        return JaxMarlTask(f"mpe/simple_spread_{n}", env, MPE_EPISODE_LENGTH, discrete=False)
+        return JaxMarlTask(
+            f"mpe/simple_spread_{n}",
+            env,
+            MPE_EPISODE_LENGTH,
+            discrete=False,
+            arrays=SpreadArrays(env),  # as mpe/simple_spread is stepped
+        )
     if name.startswith("majority:"):
         return make(f"majority/{name.split(':')[1]}")
     return make(name, episode_length=config.episode_length)

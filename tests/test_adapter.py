@@ -31,3 +31,70 @@ def test_global_state_of_agents_of_different_sizes_is_their_observations():
     expected = np.concatenate([np.asarray(raw[a]).reshape(-1) for a in task.agent_names])
     np.testing.assert_array_equal(observation.global_state, expected)
     assert observation.global_state.shape == (task.state_dim,) == (14,)
+
+
+def _spread(agents: int, landmarks: int, discrete: bool):
+    from jaxmarl.environments.mpe.default_params import CONTINUOUS_ACT, DISCRETE_ACT
+    from jaxmarl.environments.mpe.simple_spread import SimpleSpreadMPE
+
+    from lvmarl.envs.jaxmarl_adapter import JaxMarlTask
+    from lvmarl.envs.mpe import SpreadArrays
+
+    env = SimpleSpreadMPE(
+        num_agents=agents,
+        num_landmarks=landmarks,
+        action_type=DISCRETE_ACT if discrete else CONTINUOUS_ACT,
+        max_steps=26,
+    )
+    return (
+        JaxMarlTask("spread", env, 25, discrete, arrays=SpreadArrays(env)),
+        JaxMarlTask("spread", env, 25, discrete),
+    )
+
+
+@pytest.mark.parametrize(
+    "agents, landmarks, discrete", [(3, 3, False), (3, 3, True), (5, 2, False), (2, 4, True)]
+)
+def test_spread_on_arrays_equals_jaxmarl_dictionaries_bit_for_bit(agents, landmarks, discrete):
+    """SpreadArrays against jaxmarl's own dictionaries, through the adapter and compiled as
+    training compiles it: 60 steps of random actions (two automatic resets). The states, rewards
+    and episode ends are identical; the observations agree to a few units in the last place of
+    the positions they are made of (XLA fuses the position update into the observation's kernel
+    differently in the two programs, and may round a multiply-add once or twice)."""
+    arrays, dictionaries = _spread(agents, landmarks, discrete)
+    assert arrays.obs_dim == dictionaries.obs_dim
+
+    def rollout(task, key):
+        state, observation = task.reset(key)
+
+        def step(carry, key):
+            state, _ = carry
+            key_action, key_step = jax.random.split(key)
+            if discrete:
+                actions = jax.random.randint(key_action, (agents, 1), 0, 5).astype(jnp.float32)
+            else:
+                actions = jax.random.uniform(key_action, (agents, 5))
+            state, result = task.step(key_step, state, actions)
+            return (state, result.observation), (state, result)
+
+        _, steps = jax.lax.scan(step, (state, observation), jax.random.split(key, 60))
+        return observation, steps
+
+    key = jax.random.PRNGKey(7)
+    ours = jax.jit(lambda k: rollout(arrays, k))(key)
+    theirs = jax.jit(lambda k: rollout(dictionaries, k))(key)
+    leaves, tree = jax.tree_util.tree_flatten_with_path(ours)
+    assert jax.tree.structure(ours) == jax.tree.structure(theirs)
+    for (path, mine), reference in zip(leaves, jax.tree.leaves(theirs), strict=True):
+        name = jax.tree_util.keystr(path)
+        if "observation" in name and mine.dtype == np.float32:
+            np.testing.assert_allclose(mine, reference, rtol=0, atol=1e-6, err_msg=name)
+        else:
+            np.testing.assert_array_equal(mine, reference, err_msg=name)
+    truncated = np.asarray(ours[1][1].truncated)
+    assert truncated.sum() == 2  # episodes ended at steps 25 and 50
+
+
+def test_simple_spread_is_stepped_on_arrays():
+    assert make("mpe/simple_spread")._arrays is not None
+    assert make("mpe/simple_reference")._arrays is None

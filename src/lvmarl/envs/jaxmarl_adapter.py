@@ -5,12 +5,16 @@ forms the team reward (the sum of the agents' rewards, or the one reward they al
 observations and actions to the widest agent, masks unavailable discrete actions
 (``get_avail_actions``), and resets automatically while keeping the true final observation.
 Optional hooks say which agents are alive (the active mask) and how an episode ended.
+
+An environment can also be stepped on stacked arrays (``ArrayEnv``): the agents' observations
+[N, D] and rewards [N] as single arrays instead of one dictionary entry per agent, so that the
+compiled step has no piece per agent (``lvmarl.envs.mpe.SpreadArrays``).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any, Literal, NamedTuple
+from typing import Any, Literal, NamedTuple, Protocol
 
 import jax
 import jax.numpy as jnp
@@ -26,6 +30,29 @@ class AdapterState(NamedTuple):
 
 
 TeamReward = Literal["sum", "shared"]
+
+
+class ArrayStep(NamedTuple):
+    """One step of an ``ArrayEnv``: obs [N, D] (padded, float32), the new env state, the agents'
+    rewards [N] and whether the episode ended [] bool (the env's own end, not the time limit)."""
+
+    obs: jax.Array
+    env_state: Any
+    rewards: jax.Array
+    done: jax.Array
+
+
+class ArrayEnv(Protocol):
+    """A jaxmarl environment's reset and step_env on stacked arrays, agents in ``env.agents``
+    order; it must give the values the dictionary API gives."""
+
+    def reset(self, key: jax.Array) -> tuple[Any, jax.Array]:
+        """key -> (env state, obs [N, D])."""
+        ...
+
+    def step(self, key: jax.Array, env_state: Any, actions: jax.Array) -> ArrayStep:
+        """actions: [N, A] (padded; discrete actions as a float index in column 0)."""
+        ...
 
 
 def _space_size(space: Any, discrete: bool) -> int:
@@ -63,6 +90,8 @@ class JaxMarlTask:
         reports outcomes (``reports_outcomes``), without it they stay zero.
     agent_state_features: what an agent-specific (FP) global state appends of the agent's
         observation (``base.agent_states``); default all of it.
+    arrays: the same environment stepped on stacked arrays (``ArrayEnv``), used instead of its
+        dictionaries when given.
     """
 
     def __init__(
@@ -77,6 +106,7 @@ class JaxMarlTask:
         active_fn: Callable[[Any], jax.Array] | None = None,
         outcome_fn: Callable[[Any], tuple[jax.Array, jax.Array]] | None = None,
         agent_state_features: tuple[int, ...] | None = None,
+        arrays: ArrayEnv | None = None,
     ):
         if team_reward not in ("sum", "shared"):
             raise ValueError(f"unknown team_reward {team_reward!r}; valid choices: sum, shared")
@@ -89,6 +119,7 @@ class JaxMarlTask:
         self._outcome_fn = outcome_fn
         self.reports_outcomes = outcome_fn is not None
         self.agent_state_features = agent_state_features
+        self._arrays = arrays
         self.agent_names = tuple(env.agents)
         self.num_agents = len(self.agent_names)
         self.agent_obs_dims = tuple(
@@ -112,13 +143,17 @@ class JaxMarlTask:
         probe = jax.eval_shape(lambda k: self.reset(k)[1], probe_key)
         self.state_dim = int(probe.global_state.shape[-1])
 
-    def _observe(self, env_state: Any, obs_dict: dict[str, jax.Array]) -> Observation:
-        obs = jnp.stack(
+    def _stack(self, obs_dict: dict[str, jax.Array]) -> jax.Array:
+        """The agents' observations, padded to ``obs_dim`` and stacked: [N, D] float32."""
+        return jnp.stack(
             [
                 jnp.pad(obs_dict[a].reshape(-1), (0, self.obs_dim - d))
                 for a, d in zip(self.agent_names, self.agent_obs_dims, strict=True)
             ]
         ).astype(jnp.float32)
+
+    def _observe(self, env_state: Any, obs: jax.Array) -> Observation:
+        """The Observation of a state whose stacked observations are obs [N, D]."""
         action_mask = jnp.asarray(self.agent_action_mask)
         if self.discrete and hasattr(self.env, "get_avail_actions"):
             try:
@@ -161,29 +196,47 @@ class JaxMarlTask:
             for i, (a, n) in enumerate(zip(self.agent_names, self.agent_action_sizes, strict=True))
         }
 
-    def reset(self, key: jax.Array) -> tuple[AdapterState, Observation]:
+    def _env_reset(self, key: jax.Array) -> tuple[Any, jax.Array]:
+        if self._arrays is not None:
+            env_state, obs = self._arrays.reset(key)
+            return env_state, obs.astype(jnp.float32)
         obs_dict, env_state = self.env.reset(key)
+        return env_state, self._stack(obs_dict)
+
+    def _env_step(self, key: jax.Array, env_state: Any, actions: jax.Array) -> ArrayStep:
+        if self._arrays is not None:
+            result = self._arrays.step(key, env_state, actions)
+            return result._replace(obs=result.obs.astype(jnp.float32))
+        obs_dict, env_state, rewards, dones, _ = self.env.step_env(
+            key, env_state, self._env_actions(actions)
+        )
+        rewards = jnp.stack([jnp.asarray(rewards[a]) for a in self.agent_names])
+        return ArrayStep(self._stack(obs_dict), env_state, rewards, dones["__all__"])
+
+    def _team_reward(self, rewards: jax.Array) -> jax.Array:
+        """rewards [N] -> []: the shared one, or the agents' sum added in agent order."""
+        if self.team_reward == "shared":
+            return rewards[0].astype(jnp.float32)
+        return sum(rewards[i] for i in range(self.num_agents)).astype(jnp.float32)
+
+    def reset(self, key: jax.Array) -> tuple[AdapterState, Observation]:
+        env_state, obs = self._env_reset(key)
         state = AdapterState(env_state, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.float32))
-        return state, self._observe(env_state, obs_dict)
+        return state, self._observe(env_state, obs)
 
     def step(
         self, key: jax.Array, state: AdapterState, actions: jax.Array
     ) -> tuple[AdapterState, StepResult]:
         """actions: [N, A] (padded; discrete actions as a float index in column 0)."""
         key_step, key_reset = jax.random.split(key)
-        obs_dict, env_state, rewards, dones, _ = self.env.step_env(
-            key_step, state.env_state, self._env_actions(actions)
-        )
-        if self.team_reward == "shared":
-            reward = jnp.asarray(rewards[self.agent_names[0]], jnp.float32)
-        else:
-            reward = sum(rewards[a] for a in self.agent_names).astype(jnp.float32)
+        obs, env_state, rewards, env_done = self._env_step(key_step, state.env_state, actions)
+        reward = self._team_reward(rewards)
         step = state.step + 1
-        terminated = jnp.asarray(dones["__all__"], bool)
+        terminated = jnp.asarray(env_done, bool)
         truncated = (step >= self.episode_length) & ~terminated
         done = terminated | truncated
         episode_return = state.episode_return + reward
-        final_observation = self._observe(env_state, obs_dict)
+        final_observation = self._observe(env_state, obs)
 
         reset_state, reset_observation = self.reset(key_reset)
         continuing = AdapterState(env_state, step, episode_return)
