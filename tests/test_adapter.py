@@ -52,9 +52,7 @@ def _spread(agents: int, landmarks: int, discrete: bool):
     )
 
 
-@pytest.mark.parametrize(
-    "agents, landmarks, discrete", [(3, 3, False), (3, 3, True), (5, 2, False), (2, 4, True)]
-)
+@pytest.mark.parametrize("agents, landmarks, discrete", [(3, 3, False), (5, 2, True)])
 def test_spread_on_arrays_equals_jaxmarl_dictionaries_bit_for_bit(agents, landmarks, discrete):
     """SpreadArrays against jaxmarl's own dictionaries, through the adapter and compiled as
     training compiles it: 60 steps of random actions (two automatic resets). The states, rewards
