@@ -44,7 +44,7 @@ class ArrayStep(NamedTuple):
 
 class ArrayEnv(Protocol):
     """A jaxmarl environment's reset and step_env on stacked arrays, agents in ``env.agents``
-    order; it must give the values the dictionary API gives."""
+    order; it must give the values the dictionary API gives (to float rounding)."""
 
     def reset(self, key: jax.Array) -> tuple[Any, jax.Array]:
         """key -> (env state, obs [N, D])."""

@@ -25,8 +25,9 @@ class SpreadArrays:
 
     jaxmarl builds each agent's observation and reward on its own, so the compiled step has a
     piece per agent and grows with N; here each is one expression over all agents. The physics
-    are jaxmarl's own (``_world_step``); ``tests/test_adapter.py`` checks every value against
-    jaxmarl's dictionaries, bit for bit.
+    are jaxmarl's own (``_world_step``). ``tests/test_adapter.py`` checks the result against
+    jaxmarl's dictionaries: the states, rewards and episode ends bit for bit, the observations to
+    float rounding (XLA may fuse the position update into them differently).
     """
 
     def __init__(self, env: SimpleSpreadMPE):
