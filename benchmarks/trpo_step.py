@@ -4,9 +4,9 @@ At the paper's MPE shapes (4,000 samples, observation 18, 5 continuous action di
 128×128 actor with its LayerNorms) by default, all in one process and interleaved, so that the
 machine's drift moves every number alike:
 
-- ``step_ms``: ``make_trpo_step``'s update with ``cg_iters`` 10 (the reference's) and 1; their
-  difference gives ``per_cg_iteration_ms`` (one Gauss-Newton product and CG's vector work) and
-  ``outside_cg_ms`` (the gradient, the linearization, the line search and the metrics);
+- ``step_ms``: ``make_trpo_step``'s update at hatrpo's default settings, with ``cg_iters`` 10
+  (the reference's) and 1; their difference gives ``per_cg_iteration_ms`` (one Gauss-Newton
+  product and CG's vector work) and ``outside_cg_ms`` (the gradient, the linearization, the line search and the metrics);
 - ``product_ms``: one damped Gauss-Newton product J^T H J v + λv alone, from 11 against 1
   products after one linearization;
 - ``forward_ms`` and ``forward_backward_ms``: the actor's forward pass and its gradient on the
@@ -63,6 +63,10 @@ def main() -> None:
     from lvmarl.algorithms import trpo
     from lvmarl.algorithms.types import ActorBatch
     from lvmarl.networks.mlp import Actor
+    from lvmarl.training.config import make_config
+
+    # the TRPO settings of an hatrpo run (the reference's); cg_iters is varied below
+    config = make_config(algo="hatrpo", progress=False)
 
     hidden = tuple(int(h) for h in args.hidden.split(","))
     b = args.samples
@@ -84,12 +88,12 @@ def main() -> None:
     def step_with(cg_iters):
         step = trpo.make_trpo_step(
             actor.apply,
-            kl_threshold=0.01,
+            kl_threshold=config.kl_threshold,
             cg_iters=cg_iters,
-            cg_damping=0.1,
-            ls_steps=10,
-            backtrack_coef=0.8,
-            accept_ratio=0.5,
+            cg_damping=config.cg_damping,
+            ls_steps=config.ls_steps,
+            backtrack_coef=config.backtrack_coef,
+            accept_ratio=config.accept_ratio,
         )
         run = jax.jit(lambda p: step.update(p, (), batch, weight, 0.0)[0])
         return lambda: run(params)
@@ -101,7 +105,7 @@ def main() -> None:
                     dist = type(dist)(jax.nn.log_softmax(dist.log_probs, axis=-1))
                 return trpo.policy_kl(old, dist, "true").mean()
 
-            product = trpo.gauss_newton_vector_product(outputs, kl_of_outputs, p, 0.1)
+            product = trpo.gauss_newton_vector_product(outputs, kl_of_outputs, p, config.cg_damping)
             start = ravel_pytree(p)[0]
             return jax.lax.fori_loop(0, count, lambda _, v: product(v) * 1e-3, start)
 
