@@ -6,7 +6,8 @@ machine's drift moves every number alike:
 
 - ``step_ms``: ``make_trpo_step``'s update at hatrpo's default settings, with ``cg_iters`` 10
   (the reference's) and 1; their difference gives ``per_cg_iteration_ms`` (one Gauss-Newton
-  product and CG's vector work) and ``outside_cg_ms`` (the gradient, the linearization, the line search and the metrics);
+  product and CG's vector work) and ``outside_cg_ms`` (the gradient, the linearization, the
+  line search and the metrics);
 - ``product_ms``: one damped Gauss-Newton product J^T H J v + λv alone, from 11 against 1
   products after one linearization;
 - ``forward_ms`` and ``forward_backward_ms``: the actor's forward pass and its gradient on the

@@ -13,6 +13,15 @@ replay, compile it once. A cache hit returns the executable a fresh compilation 
 so results are unchanged; only programs that take over a second to compile are stored. A cache
 folder chosen by the user (``JAX_COMPILATION_CACHE_DIR``) is left alone. The program store is
 off.
+
+The CPU backend compiles at LLVM optimization level 0 (``--xla_backend_optimization_level=0``
+in ``XLA_FLAGS``). Most tests compile a program and run it for a few steps, so compilation is
+most of the suite's time, and level 0 cuts it by about 40%. The compiled programs compute the
+same functions; only their rounding differs from the default level's, and every test of the
+default run, the golden and recorded-numbers ones included, passes at both levels within its
+stated tolerance. ``LVMARL_TEST_BACKEND_OPT=default`` keeps XLA's default level; a level already
+given in ``XLA_FLAGS`` is kept too. Worker processes and the tests' subprocesses inherit the
+setting.
 """
 
 from __future__ import annotations
@@ -25,6 +34,13 @@ import tempfile
 import jax
 
 _SESSION_CACHE = "LVMARL_TEST_XLA_CACHE"
+_BACKEND_LEVEL = "--xla_backend_optimization_level"
+
+# XLA reads its flags when the first backend starts, which no import above has done yet
+if os.environ.get("LVMARL_TEST_BACKEND_OPT") != "default" and _BACKEND_LEVEL not in os.environ.get(
+    "XLA_FLAGS", ""
+):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_BACKEND_LEVEL}=0".strip()
 
 if not os.environ.get("JAX_COMPILATION_CACHE_DIR") and not jax.config.jax_compilation_cache_dir:
     if _SESSION_CACHE not in os.environ:

@@ -18,11 +18,15 @@ CoPPO (shared actor, ε₁ 0.2, ε₂ 0.1) and clip_happo with share_actor=true 
 both starting from the shared actor's initialization:
     coppo              −71.9 → −56.9 (+15.0)   −72.5 → −59.7 (+12.9)
     clip_happo_shared  −71.9 → −57.3 (+14.6)   −72.5 → −59.7 (+12.9)
+Seed 0 again after simple_spread moved to stacked arrays (the same dynamics, other rounding):
+clip_happo −71.9 → −64.1 (+7.8) at XLA's default optimization level, −71.9 → −62.5 (+9.4) at
+the level the suite compiles with (0, tests/conftest.py).
 Noise: the untrained evaluation over six seeds spans −71.6 … −74.5 (std 1.0), and after one
 iteration (4k steps) the change ranges from −2.8 to +2.2. The margin, 6, is more than twice the
-largest no-learning change and clearly below the smallest improvement observed (9.6).
-Each test takes about 40-60 s on this machine when it is otherwise idle, 12-20 s of it
-compilation; clip_happo runs by default, the seven others are marked ``slow``.
+largest no-learning change and below the smallest improvement observed (7.8).
+At the suite's level a test takes about 60 s on this machine when it is otherwise idle (17 s
+compilation, 46 s training; 30 s and 16 s at the default level); clip_happo runs by default,
+the seven others are marked ``slow``.
 """
 
 from __future__ import annotations
