@@ -17,9 +17,9 @@ off.
 The CPU backend compiles at LLVM optimization level 0 (``--xla_backend_optimization_level=0``
 in ``XLA_FLAGS``). Most tests compile a program and run it for a few steps, so compilation is
 most of the suite's time, and level 0 cuts it by about 40%. The compiled programs compute the
-same functions; only their rounding differs from the default level's, and every test of the
+same functions; only their rounding differs from the default level's. Every test of the
 default run, the golden and recorded-numbers ones included, passes at both levels within its
-stated tolerance. ``LVMARL_TEST_BACKEND_OPT=default`` keeps XLA's default level; a level already
+stated tolerance, and so do the slow learning runs at level 0. ``LVMARL_TEST_BACKEND_OPT=default`` keeps XLA's default level; a level already
 given in ``XLA_FLAGS`` is kept too. Worker processes and the tests' subprocesses inherit the
 setting.
 """
