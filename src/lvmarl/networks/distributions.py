@@ -8,6 +8,7 @@ fewer action dimensions than the widest agent) are excluded through ``dim_mask``
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import jax
@@ -17,7 +18,9 @@ import jax.numpy as jnp
 # finite (−inf would give NaN in ratios and in the reference's KL approximation).
 UNAVAILABLE_LOGIT = -1e10
 
-_LOG_2PI = jnp.log(2.0 * jnp.pi)
+# a Python float (weakly typed, so float32 in float32 arithmetic, the same value as
+# jnp.log's): no JAX operation, and so no compilation, at import time
+_LOG_2PI = math.log(2.0 * math.pi)
 
 
 class Gaussian(NamedTuple):

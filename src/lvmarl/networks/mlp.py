@@ -13,16 +13,20 @@ flags [..., L]; the hidden state is zeroed before every step that starts an epis
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from lvmarl.networks.distributions import Categorical, Gaussian
 from lvmarl.networks.layer_norm import LayerNorm
 
-RELU_GAIN = float(jnp.sqrt(2.0))
+# √2 rounded to float32, as the parameters use it; computed without a JAX operation, which
+# would compile a program at import time
+RELU_GAIN = float(np.float32(math.sqrt(2.0)))
 LAYER_NORM_EPS = 1e-5
 
 
