@@ -19,9 +19,9 @@ in ``XLA_FLAGS``). Most tests compile a program and run it for a few steps, so c
 most of the suite's time, and level 0 cuts it by about 40%. The compiled programs compute the
 same functions; only their rounding differs from the default level's. Every test of the
 default run, the golden and recorded-numbers ones included, passes at both levels within its
-stated tolerance, and so do the slow learning runs at level 0. ``LVMARL_TEST_BACKEND_OPT=default`` keeps XLA's default level; a level already
-given in ``XLA_FLAGS`` is kept too. Worker processes and the tests' subprocesses inherit the
-setting.
+stated tolerance, and so do the slow learning runs at level 0.
+``LVMARL_TEST_BACKEND_OPT=default`` keeps XLA's default level; a level already given in
+``XLA_FLAGS`` is kept too. Worker processes and the tests' subprocesses inherit the setting.
 """
 
 from __future__ import annotations

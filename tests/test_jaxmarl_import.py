@@ -1,4 +1,5 @@
-"""lvmarl imports only the jaxmarl environment modules it uses; jaxmarl itself stays whole."""
+"""lvmarl imports only the jaxmarl environment modules it uses; jaxmarl itself stays whole; and
+importing lvmarl runs no JAX operation."""
 
 import subprocess
 import sys
@@ -50,3 +51,28 @@ def test_smax_maps_are_registered_when_looked_up():
     # an MPE name needs no SMAX import; a user's smax/ name that is a built-in map is refused
     # at once; the built-in tasks are told apart from the user's
     assert result.stdout.splitlines() == ["True False", "refused", "True True False True"]
+
+
+COMPILE_SCRIPT = """
+import jax.monitoring
+compiled = []
+jax.monitoring.register_event_duration_secs_listener(
+    lambda event, seconds, **kwargs: compiled.append(event)
+    if event == "/jax/core/compile/backend_compile_duration" else None
+)
+import lvmarl.algorithms, lvmarl.cli, lvmarl.envs, lvmarl.networks, lvmarl.training.loop
+print(len(compiled))
+import jax.numpy as jnp
+jnp.log(2.0 * jnp.pi).block_until_ready()
+print(len(compiled))
+"""
+
+
+def test_importing_lvmarl_compiles_nothing():
+    result = subprocess.run(
+        [sys.executable, "-c", COMPILE_SCRIPT], capture_output=True, text=True, timeout=120
+    )
+    assert result.returncode == 0, result.stderr
+    # an operation at import time would compile a program in every process (tens of ms each
+    # on two cores); the listener does see the first operation after the imports
+    assert result.stdout.splitlines() == ["0", "1"]
