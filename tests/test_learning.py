@@ -24,9 +24,9 @@ the level the suite compiles with (0, tests/conftest.py).
 Noise: the untrained evaluation over six seeds spans −71.6 … −74.5 (std 1.0), and after one
 iteration (4k steps) the change ranges from −2.8 to +2.2. The margin, 6, is more than twice the
 largest no-learning change and below the smallest improvement observed (7.8).
-At the suite's level a test takes about 60 s on this machine when it is otherwise idle (17 s
-compilation, 46 s training; 30 s and 16 s at the default level); clip_happo runs by default,
-the seven others are marked ``slow``.
+At the suite's level a test took about 65 s in a slow hour of this machine (17 s compilation,
+46 s training; 30 s and 16 s at the default level); clip_happo runs by default, the seven
+others are marked ``slow``.
 """
 
 from __future__ import annotations
