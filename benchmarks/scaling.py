@@ -64,26 +64,9 @@ def _task(name: str, config):
     from lvmarl.envs import make
 
     if name.startswith("spread:"):
-        from jaxmarl.environments.mpe.default_params import CONTINUOUS_ACT
-        from jaxmarl.environments.mpe.simple_spread import SimpleSpreadMPE
+        from lvmarl.envs.mpe import make_mpe
 
-        from lvmarl.envs.jaxmarl_adapter import JaxMarlTask
-        from lvmarl.envs.mpe import MPE_EPISODE_LENGTH, SpreadArrays
-
-        n = int(name.split(":")[1])
-        env = SimpleSpreadMPE(
-            num_agents=n,
-            num_landmarks=n,
-            action_type=CONTINUOUS_ACT,
-            max_steps=MPE_EPISODE_LENGTH + 1,
-        )
-        return JaxMarlTask(
-            f"mpe/simple_spread_{n}",
-            env,
-            MPE_EPISODE_LENGTH,
-            discrete=False,
-            arrays=SpreadArrays(env),  # as mpe/simple_spread is stepped
-        )
+        return make_mpe("simple_spread", num_agents=int(name.split(":")[1]))
     if name.startswith("majority:"):
         return make(f"majority/{name.split(':')[1]}")
     return make(name, episode_length=config.episode_length)

@@ -96,3 +96,14 @@ def test_spread_on_arrays_equals_jaxmarl_dictionaries_bit_for_bit(agents, landma
 def test_simple_spread_is_stepped_on_arrays():
     assert make("mpe/simple_spread")._arrays is not None
     assert make("mpe/simple_reference")._arrays is None
+
+
+def test_make_mpe_builds_simple_spread_with_n_agents():
+    from lvmarl.envs.mpe import make_mpe
+
+    task = make_mpe("simple_spread", num_agents=6)
+    # N agents and N landmarks: velocity, position, 2N landmark and 4(N - 1) other-agent values
+    assert task.name == "mpe/simple_spread_6" and task.num_agents == 6
+    assert task.obs_dim == 4 + 2 * 6 + 4 * 5
+    with pytest.raises(ValueError, match="simple_spread only, not 'simple_reference'"):
+        make_mpe("simple_reference", num_agents=4)

@@ -109,22 +109,31 @@ def make_mpe(
     episode_length: int | None = None,
     obs_mode: str = "default",
     obsk: int = 1,
+    *,
+    num_agents: int | None = None,
 ):
     """An MPE scenario as a ``Task``; ``action_space`` is "continuous" (the default) or
-    "discrete"."""
+    "discrete". ``num_agents`` (simple_spread only, for the scaling benchmark): N agents and N
+    landmarks instead of jaxmarl's 3, in a task named ``mpe/simple_spread_N``."""
     from lvmarl.envs.registry import check_no_obs_options
 
     check_no_obs_options(f"mpe/{scenario}", obs_mode, obsk)
     if action_space == "default":
         action_space = "continuous"
     length = episode_length or MPE_EPISODE_LENGTH
+    name, size = f"mpe/{scenario}", {}
+    if num_agents is not None:
+        if scenario != "simple_spread":
+            raise ValueError(f"num_agents is for simple_spread only, not {scenario!r}")
+        name, size = f"{name}_{num_agents}", dict(num_agents=num_agents, num_landmarks=num_agents)
     env = _SCENARIOS[scenario](
         action_type=CONTINUOUS_ACT if action_space == "continuous" else DISCRETE_ACT,
         # The adapter owns the time limit; the env's own limit must never come first.
         max_steps=length + 1,
+        **size,
     )
     return JaxMarlTask(
-        f"mpe/{scenario}",
+        name,
         env,
         length,
         discrete=action_space == "discrete",
