@@ -4,6 +4,11 @@ categorical whose unavailable actions are masked out.
 Both are NamedTuples (pytrees), so they pass through ``vmap``/``scan`` and share one interface:
 ``log_prob``, ``entropy``, ``kl``, ``sample`` and ``mode``. Padded action dimensions (agents with
 fewer action dimensions than the widest agent) are excluded through ``dim_mask``.
+
+A sample is ``sample_with(noise(key))``: ``noise`` draws the random numbers a sample is made of
+and reads only the distribution's shapes, so an abstract instance (from ``jax.eval_shape``)
+draws them too. That lets a rollout draw every step's noise before its loop
+(training/rollout.py), with the same numbers as drawing them step by step.
 """
 
 from __future__ import annotations
@@ -55,10 +60,17 @@ class Gaussian(NamedTuple):
         per_dim = 0.5 * (var_ratio + mean_term - 1.0 - jnp.log(var_ratio))
         return (per_dim * self.dim_mask).sum(-1)
 
+    def noise(self, key: jax.Array) -> jax.Array:
+        """Standard normal draws [..., D], one per dimension."""
+        return jax.random.normal(key, self.mean.shape, self.mean.dtype)
+
+    def sample_with(self, noise: jax.Array) -> jax.Array:
+        """The sample [..., D] made of ``noise``; padded dimensions are zero."""
+        return (self.mean + self.std * noise) * self.dim_mask
+
     def sample(self, key: jax.Array) -> jax.Array:
         """A sample [..., D]; padded dimensions are zero."""
-        noise = jax.random.normal(key, self.mean.shape, self.mean.dtype)
-        return (self.mean + self.std * noise) * self.dim_mask
+        return self.sample_with(self.noise(key))
 
     def mode(self) -> jax.Array:
         """The mean, used for deterministic evaluation: [..., D]."""
@@ -96,9 +108,19 @@ class Categorical(NamedTuple):
         approximation used in TRPO."""
         return (self.probs() * (self.log_probs - other.log_probs)).sum(-1)
 
+    def noise(self, key: jax.Array) -> jax.Array:
+        """Gumbel draws [..., A], one per action: the sample is the action whose log-probability
+        plus draw is largest, as ``jax.random.categorical`` samples."""
+        return jax.random.gumbel(key, self.log_probs.shape, self.log_probs.dtype)
+
+    def sample_with(self, noise: jax.Array) -> jax.Array:
+        """The sample made of ``noise``: action indices [..., 1] as float32, so that actions of
+        both kinds share a buffer."""
+        return jnp.argmax(noise + self.log_probs, axis=-1)[..., None].astype(jnp.float32)
+
     def sample(self, key: jax.Array) -> jax.Array:
-        """Action indices [..., 1] as float32, so that actions of both kinds share a buffer."""
-        return jax.random.categorical(key, self.log_probs)[..., None].astype(jnp.float32)
+        """Action indices [..., 1] as float32 (``sample_with``)."""
+        return self.sample_with(self.noise(key))
 
     def mode(self) -> jax.Array:
         """The most probable action [..., 1]."""

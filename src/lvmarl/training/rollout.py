@@ -50,24 +50,56 @@ def step_outcome(result: StepResult) -> Outcome:
     return result.outcome
 
 
-def act(
-    apply: Any, agent_params: Any, observation: Observation, key: jax.Array, deterministic: bool
+def agent_noise(
+    apply: Any, agent_params: Any, observation: Observation, key: jax.Array
+) -> jax.Array:
+    """The random draws of every agent's action sample, [N, E, A]: agent n's from the n-th of
+    ``N`` keys split from ``key``. Only the shapes of the parameters and the observation are
+    read (``Gaussian.noise``), so a rollout draws every step's noise before its loop.
+
+    apply: (params, obs [E, D], mask [E, A]) -> distribution over [E].
+    """
+    first = jax.tree.map(lambda x: x[0], agent_params)
+    abstract = jax.eval_shape(apply, first, observation.obs[:, 0], observation.action_mask[:, 0])
+    keys = jax.random.split(key, observation.obs.shape[1])
+    return jax.vmap(abstract.noise)(keys)
+
+
+def act_with_noise(
+    apply: Any, agent_params: Any, observation: Observation, noise: jax.Array | None
 ) -> tuple[jax.Array, jax.Array]:
-    """Actions [E, N, A] and their log-probs [E, N] for a batch of environments.
+    """Actions [E, N, A] and their log-probs [E, N] for a batch of environments: each agent's
+    sample made of its ``noise`` [N, E, A] (``agent_noise``), or its mode when ``noise`` is None.
 
     agent_params: a parameter tree with a leading [N] axis (one set per agent).
     """
 
-    def per_agent(params, obs, mask, agent_key):
+    def per_agent(params, obs, mask, agent_noise):
         dist = apply(params, obs, mask)
-        action = dist.mode() if deterministic else dist.sample(agent_key)
+        action = dist.mode() if agent_noise is None else dist.sample_with(agent_noise)
         return action, dist.log_prob(action)
 
-    num_agents = observation.obs.shape[1]
-    keys = jax.random.split(key, num_agents)
-    return jax.vmap(per_agent, in_axes=(0, 1, 1, 0), out_axes=1)(
-        agent_params, observation.obs, observation.action_mask, keys
+    return jax.vmap(per_agent, in_axes=(0, 1, 1, None if noise is None else 0), out_axes=1)(
+        agent_params, observation.obs, observation.action_mask, noise
     )
+
+
+def act(
+    apply: Any, agent_params: Any, observation: Observation, key: jax.Array, deterministic: bool
+) -> tuple[jax.Array, jax.Array]:
+    """Actions [E, N, A] and their log-probs [E, N] for a batch of environments, sampled with
+    ``key`` (or the modes, ``deterministic``).
+
+    agent_params: a parameter tree with a leading [N] axis (one set per agent).
+    """
+    noise = None if deterministic else agent_noise(apply, agent_params, observation, key)
+    return act_with_noise(apply, agent_params, observation, noise)
+
+
+def _policy_of_step(apply_step: Any, hidden: jax.Array, start: jax.Array) -> Any:
+    """A recurrent ``apply_step`` as the (params, obs, mask) -> distribution that
+    ``agent_noise`` reads the shapes of, at the hidden states [E, N, H] and flags [E] given."""
+    return lambda params, obs, mask: apply_step(params, obs, mask, hidden[:, 0], start)[0]
 
 
 def act_recurrent(
@@ -76,27 +108,51 @@ def act_recurrent(
     observation: Observation,
     hidden: jax.Array,
     start: jax.Array,
-    key: jax.Array,
+    key: jax.Array | None,
     deterministic: bool,
+    noise: jax.Array | None = None,
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
     """``act`` for recurrent policies: actions [E, N, A], log-probs [E, N] and the hidden states
     after the step [E, N, H], from the hidden states before it [E, N, H] and the episode-start
-    flags [E] (a starting episode's state is zeroed first).
+    flags [E] (a starting episode's state is zeroed first). ``noise`` [N, E, A], if given, is
+    used instead of drawing it with ``key`` (as ``act_with_noise``).
 
     apply_step: (params, obs [E, D], mask [E, A], hidden [E, H], start [E]) ->
     (distribution over [E], hidden [E, H]).
     """
 
-    def per_agent(params, obs, mask, agent_hidden, agent_key):
+    if noise is None and not deterministic:
+        policy = _policy_of_step(apply_step, hidden, start)
+        noise = agent_noise(policy, agent_params, observation, key)
+
+    def per_agent(params, obs, mask, agent_hidden, agent_noise):
         dist, agent_hidden = apply_step(params, obs, mask, agent_hidden, start)
-        action = dist.mode() if deterministic else dist.sample(agent_key)
+        action = dist.mode() if agent_noise is None else dist.sample_with(agent_noise)
         return action, dist.log_prob(action), agent_hidden
 
-    num_agents = observation.obs.shape[1]
-    keys = jax.random.split(key, num_agents)
-    return jax.vmap(per_agent, in_axes=(0, 1, 1, 1, 0), out_axes=1)(
-        agent_params, observation.obs, observation.action_mask, hidden, keys
+    in_axes = (0, 1, 1, 1, None if noise is None else 0)
+    return jax.vmap(per_agent, in_axes=in_axes, out_axes=1)(
+        agent_params, observation.obs, observation.action_mask, hidden, noise
     )
+
+
+def step_randomness(
+    key: jax.Array, length: int, draw_action_noise: Any, num_envs: int
+) -> tuple[jax.Array, jax.Array]:
+    """Every step's random inputs, drawn before the rollout's loop: the action noise
+    [T, N, E, A] and the environments' keys [T, E], the same numbers as drawing them in each
+    step (step t's key is the t-th of ``length`` split from ``key``, split again into the
+    actions' key and the environments').
+
+    draw_action_noise: key -> [N, E, A] (``agent_noise``). On CPU one draw of all the steps'
+    numbers costs much less than a small draw in every step.
+    """
+
+    def per_step(step_key):
+        key_act, key_env = jax.random.split(step_key)
+        return draw_action_noise(key_act), jax.random.split(key_env, num_envs)
+
+    return jax.vmap(per_step)(jax.random.split(key, length))
 
 
 def _transition(observation: Observation, actions, log_prob, result) -> Transition:
@@ -132,15 +188,22 @@ def recurrent_rollout(
     start [E]) -> critic hidden after the step [E, V, H].
     """
     step_envs = jax.vmap(task.step)
+    r = rollout_state
+    policy = _policy_of_step(apply_step, r.actor_hidden, r.start)
+    noise, env_keys = step_randomness(
+        key,
+        length,
+        lambda k: agent_noise(policy, agent_params, r.observation, k),
+        r.observation.obs.shape[0],
+    )
 
-    def one_step(carry, step_key):
+    def one_step(carry, randomness):
         env_state, observation, actor_hidden, critic_hidden, start = carry
-        key_act, key_env = jax.random.split(step_key)
+        step_noise, env_keys = randomness
         actions, log_prob, next_actor = act_recurrent(
-            apply_step, agent_params, observation, actor_hidden, start, key_act, False
+            apply_step, agent_params, observation, actor_hidden, start, None, False, step_noise
         )
         next_critic = critic_step(observation, critic_hidden, start)
-        env_keys = jax.random.split(key_env, observation.obs.shape[0])
         env_state, result = step_envs(env_keys, env_state, actions)
         transition = _transition(observation, actions, log_prob, result)._replace(
             actor_hidden=actor_hidden, critic_hidden=critic_hidden, start=start
@@ -149,10 +212,9 @@ def recurrent_rollout(
         carry = (env_state, result.observation, next_actor, next_critic, done)
         return carry, transition
 
-    r = rollout_state
     init = (r.env_state, r.observation, r.actor_hidden, r.critic_hidden, r.start)
     (env_state, observation, actor_hidden, critic_hidden, start), transitions = jax.lax.scan(
-        one_step, init, jax.random.split(key, length)
+        one_step, init, (noise, env_keys)
     )
     rollout_state = r.replace(
         env_state=env_state,
@@ -176,18 +238,23 @@ def rollout(
     """Step ``E`` environments for ``length`` steps; returns the final env state and
     observation and the stacked transitions [T, E, ...]."""
     step_envs = jax.vmap(task.step)
+    noise, env_keys = step_randomness(
+        key,
+        length,
+        lambda k: agent_noise(apply, agent_params, observation, k),
+        observation.obs.shape[0],
+    )
 
-    def one_step(carry, step_key):
+    def one_step(carry, randomness):
         env_state, observation = carry
-        key_act, key_env = jax.random.split(step_key)
-        actions, log_prob = act(apply, agent_params, observation, key_act, deterministic=False)
-        env_keys = jax.random.split(key_env, observation.obs.shape[0])
+        step_noise, env_keys = randomness
+        actions, log_prob = act_with_noise(apply, agent_params, observation, step_noise)
         env_state, result = step_envs(env_keys, env_state, actions)
         transition = _transition(observation, actions, log_prob, result)
         return (env_state, result.observation), transition
 
     (env_state, observation), transitions = jax.lax.scan(
-        one_step, (env_state, observation), jax.random.split(key, length)
+        one_step, (env_state, observation), (noise, env_keys)
     )
     return env_state, observation, transitions
 
