@@ -33,7 +33,7 @@ def test_global_state_of_agents_of_different_sizes_is_their_observations():
     assert observation.global_state.shape == (task.state_dim,) == (14,)
 
 
-def _spread(agents: int, landmarks: int, discrete: bool):
+def _spread(agents: int, landmarks: int, discrete: bool, noise: float = 0.0):
     from jaxmarl.environments.mpe.default_params import CONTINUOUS_ACT, DISCRETE_ACT
     from jaxmarl.environments.mpe.simple_spread import SimpleSpreadMPE
 
@@ -45,6 +45,7 @@ def _spread(agents: int, landmarks: int, discrete: bool):
         num_landmarks=landmarks,
         action_type=DISCRETE_ACT if discrete else CONTINUOUS_ACT,
         max_steps=26,
+        **({"u_noise": jnp.full((agents,), noise)} if noise else {}),
     )
     return (
         JaxMarlTask("spread", env, 25, discrete, arrays=SpreadArrays(env)),
@@ -52,15 +53,23 @@ def _spread(agents: int, landmarks: int, discrete: bool):
     )
 
 
-@pytest.mark.parametrize("agents, landmarks, discrete", [(3, 3, False), (5, 2, True)])
-def test_spread_on_arrays_equals_jaxmarl_dictionaries_bit_for_bit(agents, landmarks, discrete):
+@pytest.mark.parametrize(
+    "agents, landmarks, discrete, noise",
+    [(3, 3, False, 0.0), (5, 2, True, 0.0), (3, 3, False, 0.3)],
+)
+def test_spread_on_arrays_equals_jaxmarl_dictionaries_bit_for_bit(
+    agents, landmarks, discrete, noise
+):
     """SpreadArrays against jaxmarl's own dictionaries, through the adapter and compiled as
-    training compiles it: 60 steps of random actions (two automatic resets). The states, rewards
-    and episode ends are identical; the observations agree to a few units in the last place of
-    the positions they are made of (XLA fuses the position update into the observation's kernel
-    differently in the two programs, and may round a multiply-add once or twice)."""
-    arrays, dictionaries = _spread(agents, landmarks, discrete)
+    training compiles it: 60 steps of random actions (two automatic resets), without action
+    noise (which SpreadArrays then does not draw) and with it. The states, rewards and episode
+    ends are equal (without noise a zero's sign may differ: jaxmarl adds 0 times a draw); the
+    observations agree to a few units in the last place of the positions they are made of (XLA
+    fuses the position update into the observation's kernel differently in the two programs,
+    and may round a multiply-add once or twice)."""
+    arrays, dictionaries = _spread(agents, landmarks, discrete, noise)
     assert arrays.obs_dim == dictionaries.obs_dim
+    assert arrays._arrays.noiseless == (noise == 0.0)
 
     def rollout(task, key):
         state, observation = task.reset(key)

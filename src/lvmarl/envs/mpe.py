@@ -25,9 +25,13 @@ class SpreadArrays:
 
     jaxmarl builds each agent's observation and reward on its own, so the compiled step has a
     piece per agent and grows with N; here each is one expression over all agents. The physics
-    are jaxmarl's own (``_world_step``). ``tests/test_adapter.py`` checks the result against
-    jaxmarl's dictionaries: the states, rewards and episode ends bit for bit, the observations to
-    float rounding (XLA may fuse the position update into them differently).
+    are jaxmarl's own (its environment forces and integration). ``tests/test_adapter.py`` checks
+    the result against jaxmarl's dictionaries: the states, rewards and episode ends bit for bit,
+    the observations to float rounding (XLA may fuse the position update into them differently).
+
+    Without action or communication noise (simple_spread's default: both levels zero) a step
+    draws no random numbers: jaxmarl adds zero times a normal draw to every force and message,
+    which changes nothing but the sign of a zero, and costs a small draw in every step.
     """
 
     def __init__(self, env: SimpleSpreadMPE):
@@ -36,6 +40,7 @@ class SpreadArrays:
         n = env.num_agents
         # others[i]: the other agents in index order, as each agent observes them
         self._others = np.array([[j for j in range(n) if j != i] for i in range(n)], np.int32)
+        self.noiseless = not (np.any(np.asarray(env.u_noise)) or np.any(np.asarray(env.c_noise)))
 
     def observations(self, state: Any) -> jax.Array:
         """[N, 4 + 2L + 4(N - 1)]: velocity, position, the landmarks and the other agents
@@ -73,6 +78,17 @@ class SpreadArrays:
         coverage = jnp.sum(distances)
         return local * env.local_ratio + coverage * (1 - env.local_ratio)
 
+    def _world_step(self, state: Any, u: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """jaxmarl's ``_world_step`` without its noise draws: positions and velocities [N + L, 2]
+        after the agents' forces u [N, 2]."""
+        env = self.env
+        forces = jnp.where(env.moveable[: env.num_agents, None], u, 0.0)
+        forces = jnp.concatenate([forces, jnp.zeros((env.num_landmarks, 2))])
+        forces = env._apply_environment_force(forces, state)
+        return env._integrate_state(
+            forces, state.p_pos, state.p_vel, env.mass, env.moveable, env.max_speed
+        )
+
     def reset(self, key: jax.Array) -> tuple[Any, jax.Array]:
         _, state = self.env.reset(key)
         return state, self.observations(state)
@@ -86,11 +102,15 @@ class SpreadArrays:
         c = jnp.asarray(c)
         if c.shape[1] < env.dim_c:  # silent agents' channels, kept as zeros
             c = jnp.concatenate([c, jnp.zeros((env.num_agents, env.dim_c - c.shape[1]))], axis=1)
-        key, key_world = jax.random.split(key)
-        p_pos, p_vel = env._world_step(key_world, env_state, u)
-        c = env._apply_comm_action(
-            jax.random.split(key, env.num_agents), c, env.c_noise, env.silent
-        )
+        if self.noiseless:
+            p_pos, p_vel = self._world_step(env_state, u)
+            c = jnp.where(env.silent[:, None], 0.0, c)
+        else:
+            key, key_world = jax.random.split(key)
+            p_pos, p_vel = env._world_step(key_world, env_state, u)
+            c = env._apply_comm_action(
+                jax.random.split(key, env.num_agents), c, env.c_noise, env.silent
+            )
         done = env_state.step >= env.max_steps
         state = env_state.replace(p_pos=p_pos, p_vel=p_vel, c=c, done=done, step=env_state.step + 1)
         return ArrayStep(self.observations(state), state, self.rewards(state), done)
