@@ -253,3 +253,33 @@ def test_unavailable_logit_keeps_differences_finite():
     diff = np.asarray(p.log_probs - q.log_probs)
     assert np.all(np.isfinite(diff))
     assert UNAVAILABLE_LOGIT > -np.inf
+
+
+# -- noise: what a sample is made of --------------------------------------------------------
+
+
+def _both_kinds():
+    mean = jax.random.normal(jax.random.PRNGKey(3), (6, 4))
+    gaussian = Gaussian(mean, jnp.full((6, 4), 0.4), jnp.ones((6, 4)))
+    logits = jax.random.normal(jax.random.PRNGKey(4), (6, 4)) * 2
+    available = jnp.ones((6, 4)).at[0, 1].set(0)
+    return gaussian, Categorical.from_logits(logits, available)
+
+
+@pytest.mark.parametrize("kind", [0, 1], ids=["gaussian", "categorical"])
+def test_a_sample_is_made_of_its_noise_and_an_abstract_distribution_draws_the_same(kind):
+    dist = _both_kinds()[kind]
+    key = jax.random.PRNGKey(11)
+    noise = dist.noise(key)
+    np.testing.assert_array_equal(dist.sample(key), dist.sample_with(noise))
+    # only the shapes are read: the abstract distribution of jax.eval_shape draws the same
+    abstract = jax.eval_shape(lambda: dist)
+    np.testing.assert_array_equal(abstract.noise(key), noise)
+
+
+def test_categorical_sample_is_jax_random_categorical():
+    _, dist = _both_kinds()
+    for seed in range(5):
+        key = jax.random.PRNGKey(seed)
+        expected = jax.random.categorical(key, dist.log_probs)[..., None].astype(jnp.float32)
+        np.testing.assert_array_equal(dist.sample(key), expected)
