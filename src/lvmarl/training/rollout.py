@@ -55,7 +55,7 @@ def agent_noise(
 ) -> jax.Array:
     """The random draws of every agent's action sample, [N, E, A]: agent n's from the n-th of
     ``N`` keys split from ``key``. Only the shapes of the parameters and the observation are
-    read (``Gaussian.noise``), so a rollout draws every step's noise before its loop.
+    read (the distribution's ``noise``), so a rollout draws every step's noise before its loop.
 
     apply: (params, obs [E, D], mask [E, A]) -> distribution over [E].
     """
@@ -63,6 +63,11 @@ def agent_noise(
     abstract = jax.eval_shape(apply, first, observation.obs[:, 0], observation.action_mask[:, 0])
     keys = jax.random.split(key, observation.obs.shape[1])
     return jax.vmap(abstract.noise)(keys)
+
+
+def _action(dist: Any, noise: jax.Array | None) -> jax.Array:
+    """The sample made of ``noise``, or the mode when there is none."""
+    return dist.mode() if noise is None else dist.sample_with(noise)
 
 
 def act_with_noise(
@@ -76,7 +81,7 @@ def act_with_noise(
 
     def per_agent(params, obs, mask, agent_noise):
         dist = apply(params, obs, mask)
-        action = dist.mode() if agent_noise is None else dist.sample_with(agent_noise)
+        action = _action(dist, agent_noise)
         return action, dist.log_prob(action)
 
     return jax.vmap(per_agent, in_axes=(0, 1, 1, None if noise is None else 0), out_axes=1)(
@@ -127,7 +132,7 @@ def act_recurrent(
 
     def per_agent(params, obs, mask, agent_hidden, agent_noise):
         dist, agent_hidden = apply_step(params, obs, mask, agent_hidden, start)
-        action = dist.mode() if agent_noise is None else dist.sample_with(agent_noise)
+        action = _action(dist, agent_noise)
         return action, dist.log_prob(action), agent_hidden
 
     in_axes = (0, 1, 1, 1, None if noise is None else 0)
