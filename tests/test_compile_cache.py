@@ -46,3 +46,33 @@ def test_default_is_a_user_cache_folder(tmp_path, restore_jax_config, monkeypatc
 def test_off_disables_the_cache(restore_jax_config):
     assert compile_cache.configure("off") is None
     assert not jax.config.jax_enable_compilation_cache
+
+
+def test_every_program_is_kept(tmp_path, restore_jax_config):
+    """A run's start makes dozens of small eager programs (the environment's constructor, the
+    evaluation's keys); reading them back is faster than compiling them again."""
+    compile_cache.configure(str(tmp_path))
+    assert jax.config.jax_persistent_cache_min_compile_time_secs == 0.0
+
+
+def test_the_command_line_turns_the_cache_on_before_building_the_task(
+    tmp_path, restore_jax_config, monkeypatch, capsys
+):
+    """So that the task constructor's programs are cached as well."""
+    from lvmarl import cli
+    from lvmarl.config import ConfigError
+    from lvmarl.training import config as training_config
+
+    seen = {}
+
+    def make_config_and_task(values):
+        seen["folder"] = jax.config.jax_compilation_cache_dir
+        seen["enabled"] = jax.config.jax_enable_compilation_cache
+        raise ConfigError("stop before the task is built")
+
+    monkeypatch.setattr(training_config, "make_config_and_task", make_config_and_task)
+    folder = tmp_path / "cache"
+    code = cli.main(["train", f"compile_cache={folder}", f"out={tmp_path / 'run'}"])
+    assert code == 2 and "stop before the task is built" in capsys.readouterr().err
+    assert seen == {"folder": str(folder), "enabled": True}
+    assert not (tmp_path / "run").exists()

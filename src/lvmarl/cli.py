@@ -73,6 +73,14 @@ def _train_values(argv: Sequence[str]) -> dict[str, object]:
     return values
 
 
+def _use_compile_cache(setting: str) -> None:
+    """Turn the compile cache on (or off) before the task is built: its constructor's small
+    programs are then read from the cache too (``train`` applies the same setting again)."""
+    from lvmarl.training import compile_cache
+
+    compile_cache.configure(setting)
+
+
 def _train_config(argv: Sequence[str]):
     from lvmarl.training.config import make_config
 
@@ -83,9 +91,11 @@ def _train(argv: Sequence[str]) -> int:
     if any(token.startswith("resume=") for token in argv):
         return _resume(argv)
     try:
-        from lvmarl.training.config import make_config_and_task
+        from lvmarl.training.config import TrainConfig, make_config_and_task
 
-        config, task = make_config_and_task(_train_values(argv))
+        values = _train_values(argv)
+        _use_compile_cache(build(TrainConfig, values).compile_cache)
+        config, task = make_config_and_task(values)
     except ValueError as error:  # checked before JAX is imported: a bad key fails at once
         return _error(str(error))
     from lvmarl.training.loop import prepare_out_dir, train
@@ -122,6 +132,7 @@ def _resume(argv: Sequence[str]) -> int:
         if not options.resume:
             raise ConfigError("resume= needs a run folder")
         config = load_run_config(options.resume, options.progress)
+        _use_compile_cache(config.compile_cache)
         task = make_task(config)
         resume = prepare_resume(config, task, options.resume, options.checkpoint)
     except ValueError as error:  # ConfigError and CheckpointError included

@@ -18,8 +18,11 @@ from pathlib import Path
 
 import jax
 
-# Programs that compile faster than this are not worth a file.
-MIN_COMPILE_SECONDS = 0.5
+# Every program is kept, the small ones too: a run's start makes dozens of small eager
+# operations (the environment's constructor, the evaluation's keys), each compiled in tens of
+# milliseconds and read back in about 2 ms. Kept, they brought a second run of the main job to
+# its first iteration 0.4-0.7 s sooner (docs/performance.md, "Compile time and a second run").
+MIN_COMPILE_SECONDS = 0.0
 
 
 def default_folder() -> Path:
