@@ -193,6 +193,26 @@ def test_cli_replay_from_config_yaml(base_run, tmp_path, capsys):
     assert "results:" in capsys.readouterr().out
 
 
+def test_a_seed_trained_with_others_has_the_numbers_it_has_alone():
+    """No seed's training reads another's: seed 2 of seeds 0-3 ends two iterations where seed 2
+    trained alone does, every state and metric equal to float rounding (on a CPU each seed's
+    iteration runs in turn, and the default build gave the same bits; at the tests' LLVM
+    optimization level 0 the last digits can differ)."""
+    values = dict(TINY, hidden=(128, 128), algo=BASE_ALGO, env="mpe/simple_spread", total_steps=200)
+    runs = {}
+    for first, seeds in ((0, 4), (2, 1)):
+        config = build(TrainConfig, dict(values, seed=first, seeds=seeds))
+        learner = Learner(config, make_task(config))
+        keys = jax.numpy.stack([jax.random.PRNGKey(first + s) for s in range(seeds)])
+        run = jax.jit(lambda s, r, learner=learner: learner.run_chunk(s, r, 2))
+        states, _, metrics = run(learner.init_seeds(keys), learner.init_rollout_seeds(keys))
+        runs[seeds] = jax.tree.map(np.asarray, (states, metrics))
+    together = jax.tree.map(lambda x: x[2], runs[4])
+    alone = jax.tree.map(lambda x: x[0], runs[1])
+    close = lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)  # noqa: E731
+    jax.tree.map(close, together, alone)
+
+
 # -- every algorithm, one compiled iteration at a time --------------------------------------
 
 

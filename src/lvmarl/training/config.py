@@ -114,9 +114,9 @@ class TrainConfig:
     )
     update_seed_batch: int | None = field(
         None,
-        "seeds updated side by side (vmap) per step of a compiled loop; 0: all at once; "
-        "default: 1 on CPU (batched matmuls are slow there), 0 on accelerators, stored as "
-        "the number chosen",
+        "seeds trained side by side (vmap) per step of a compiled loop (a JAX task's rollout "
+        "and update, a host task's update); 0: all at once; default: 1 on CPU (batched "
+        "matmuls are slow there), 0 on accelerators, stored as the number chosen",
         min=0,
     )
     env_workers: int = field(

@@ -628,12 +628,18 @@ class Learner:
 
     def run_chunk(self, states: LearnerState, rollout_states: RolloutState, iterations: int):
         """``iterations`` iterations of every seed [S, ...] of a JAX task; metrics
-        [S, iterations, ...]."""
+        [S, iterations, ...].
+
+        Each iteration maps ``iteration`` (rollout, then update) over the seeds,
+        ``update_seed_batch`` at a time: on a CPU one seed after another, so that a seed's
+        numbers are those of the same seed trained alone (docs/performance.md, "Choices made
+        for the CPU"), and only one seed's trajectory is held at a time.
+        """
 
         def one_iteration(carry, _):
-            states, rollout_states = carry
-            rollout_states, trajectories = map_leading(self.rollout, (states, rollout_states))
-            states, metrics = self.update_seeds(states, trajectories)
+            states, rollout_states, metrics = map_leading(
+                self.iteration, carry, self.update_seed_batch
+            )
             return (states, rollout_states), metrics
 
         (states, rollout_states), metrics = jax.lax.scan(
