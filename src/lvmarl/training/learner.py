@@ -631,9 +631,10 @@ class Learner:
         [S, iterations, ...].
 
         Each iteration maps ``iteration`` (rollout, then update) over the seeds,
-        ``update_seed_batch`` at a time: on a CPU one seed after another, so that a seed's
-        numbers are those of the same seed trained alone (docs/performance.md, "Choices made
-        for the CPU"), and only one seed's trajectory is held at a time.
+        ``update_seed_batch`` at a time: on a CPU one seed after another, so that only one
+        seed's trajectory is held at a time and a seed computes what it computes alone
+        (the same numbers in the default build; docs/performance.md, "Choices made for the
+        CPU").
         """
 
         def one_iteration(carry, _):
