@@ -4,7 +4,7 @@ For each algorithm: env steps/s of training (compile excluded, reported apart) a
 resident memory of a fresh process, at
 - ``paper``: the paper's MPE setting (20 envs x 200 steps, MLP 128x128, 5 epochs, 1 minibatch),
   one seed;
-- ``paper_8_seeds``: the same with 8 seeds vmapped in one process (total env steps/s);
+- ``paper_8_seeds``: the same with 8 seeds in one process (total env steps/s);
 - ``throughput``: 8 seeds x 64 envs x 100 steps, the setting we recommend for sweeps on a CPU.
 
 Each measurement runs in its own subprocess so that peak RSS is its own; the rate is the median
@@ -13,8 +13,12 @@ shared machine the two can differ by a third). ``--end-to-end N`` also runs ``lv
 N iterations per algorithm and setting, and reports env steps over the process's wall clock less
 its compile time, so that imports, evaluation, logging and checkpoints count.
 
+``--side-by-side`` instead compiles everything in one process and times the chunks in turns
+(a chunk of each, ``--repeats`` times): on a machine whose speed drifts from minute to minute,
+the way to compare two algorithms or settings (no peak memory per measurement then).
+
     python benchmarks/throughput.py [--algos happo,clip_happo] [--settings paper] [--iterations 10]
-        [--repeats 5] [--end-to-end 100]
+        [--repeats 5] [--end-to-end 100] [--side-by-side]
 """
 
 from __future__ import annotations
@@ -29,7 +33,9 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any, NamedTuple
 
 SETTINGS = {
     "paper": {"seeds": 1, "n_envs": 20, "rollout_len": 200},
@@ -39,9 +45,17 @@ SETTINGS = {
 ALGOS = ("clip_happo", "happo", "mappo", "ippo", "clip_hatrpo", "hatrpo")
 
 
-def measure(algo: str, setting: str, iterations: int, env: str, repeats: int) -> dict:
-    """Run in this process: compile, then time ``repeats`` chunks of ``iterations`` iterations
-    for every seed (the median chunk gives the rate; the best one is reported too)."""
+class Prepared(NamedTuple):
+    """A compiled chunk of ``iterations`` iterations, ready to be timed."""
+
+    info: dict
+    steps: int  # env steps of one chunk, all seeds
+    run: Callable[[], Any]  # runs one chunk and waits for it
+
+
+def prepare(algo: str, setting: str, iterations: int, env: str) -> Prepared:
+    """Compile ``algo``'s chunk at ``setting`` and run it once untimed (first-call
+    allocation)."""
     import jax
 
     from lvmarl.config import build
@@ -56,22 +70,17 @@ def measure(algo: str, setting: str, iterations: int, env: str, repeats: int) ->
     learner = Learner(config, task)
     keys = jax.numpy.stack([jax.random.PRNGKey(i) for i in range(config.seeds)])
     start = time.perf_counter()
-    states = learner.init_seeds(keys)
-    rollouts = learner.init_rollout_seeds(keys)
-    run = learner.compile_chunk(states, rollouts, iterations)
+    carry = [learner.init_seeds(keys), learner.init_rollout_seeds(keys)]
+    chunk = learner.compile_chunk(*carry, iterations)
     compile_seconds = time.perf_counter() - start
-    # One untimed pass so that first-call allocation is not counted.
-    states, rollouts, metrics = run(states, rollouts)
-    jax.block_until_ready(metrics)
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        states, rollouts, metrics = run(states, rollouts)
+
+    def run():
+        states, rollouts, metrics = chunk(*carry)
         jax.block_until_ready(metrics)
-        times.append(time.perf_counter() - start)
-    seconds = statistics.median(times)
-    steps = iterations * config.batch_size * config.seeds
-    return {
+        carry[:] = [states, rollouts]
+
+    run()
+    info = {
         "algo": algo,
         "setting": setting,
         "env": env,
@@ -79,13 +88,48 @@ def measure(algo: str, setting: str, iterations: int, env: str, repeats: int) ->
         "n_envs": config.n_envs,
         "rollout_len": config.rollout_len,
         "iterations_timed": iterations,
-        "repeats": repeats,
-        "env_steps_per_second": round(steps / seconds, 1),
-        "best_env_steps_per_second": round(steps / min(times), 1),
-        "seconds_per_iteration": round(seconds / iterations, 4),
         "compile_seconds": round(compile_seconds, 2),
-        "peak_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
     }
+    return Prepared(info, iterations * config.batch_size * config.seeds, run)
+
+
+def _timed(run: Callable[[], Any]) -> float:
+    start = time.perf_counter()
+    run()
+    return time.perf_counter() - start
+
+
+def _rates(prepared: Prepared, times: list[float]) -> dict:
+    """The median chunk gives the rate; the best one is reported too."""
+    seconds = statistics.median(times)
+    return {
+        **prepared.info,
+        "repeats": len(times),
+        "env_steps_per_second": round(prepared.steps / seconds, 1),
+        "best_env_steps_per_second": round(prepared.steps / min(times), 1),
+        "seconds_per_iteration": round(seconds / prepared.info["iterations_timed"], 4),
+    }
+
+
+def measure(algo: str, setting: str, iterations: int, env: str, repeats: int) -> dict:
+    """Run in this process: compile, then time ``repeats`` chunks of ``iterations`` iterations
+    for every seed, and the process's peak memory."""
+    prepared = prepare(algo, setting, iterations, env)
+    times = [_timed(prepared.run) for _ in range(repeats)]
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return {**_rates(prepared, times), "peak_rss_mb": round(peak, 1)}
+
+
+def side_by_side(entries: list[tuple[str, str]], iterations: int, env: str, repeats: int):
+    """Every (algo, setting) compiled in this one process, then ``repeats`` rounds that time
+    one chunk of each in turn: on a machine whose speed drifts, the only fair comparison.
+    No peak memory per entry (they share the process)."""
+    prepared = [prepare(algo, setting, iterations, env) for algo, setting in entries]
+    times: list[list[float]] = [[] for _ in prepared]
+    for _ in range(repeats):
+        for entry, entry_times in zip(prepared, times, strict=True):
+            entry_times.append(_timed(entry.run))
+    return [{**_rates(p, t), "side_by_side": True} for p, t in zip(prepared, times, strict=True)]
 
 
 def end_to_end(algo: str, setting: str, iterations: int, env: str) -> dict:
@@ -121,26 +165,9 @@ def end_to_end(algo: str, setting: str, iterations: int, env: str) -> dict:
     }
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--algos", default=",".join(ALGOS))
-    parser.add_argument("--settings", default=",".join(SETTINGS))
-    parser.add_argument("--iterations", type=int, default=10)
-    parser.add_argument("--repeats", type=int, default=5, help="timed chunks (median reported)")
-    parser.add_argument(
-        "--end-to-end",
-        type=int,
-        default=0,
-        metavar="ITERATIONS",
-        help="also time `lvmarl train` processes of this many iterations (0: skip)",
-    )
-    parser.add_argument("--env", default="mpe/simple_spread")
-    parser.add_argument("--one", help=argparse.SUPPRESS)
-    args = parser.parse_args()
-    if args.one:
-        algo, setting = args.one.split(":")
-        print(json.dumps(measure(algo, setting, args.iterations, args.env, args.repeats)))
-        return
+def in_subprocesses(args: argparse.Namespace) -> list[dict]:
+    """Each measurement in a fresh process of its own (so that its peak memory is its own),
+    and ``lvmarl train`` end to end after it when asked."""
     results = []
     for setting in args.settings.split(","):
         for algo in args.algos.split(","):
@@ -157,6 +184,42 @@ def main() -> None:
             if args.end_to_end:
                 results.append(end_to_end(algo, setting, args.end_to_end, args.env))
                 print(json.dumps(results[-1]), file=sys.stderr)
+    return results
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--algos", default=",".join(ALGOS))
+    parser.add_argument("--settings", default=",".join(SETTINGS))
+    parser.add_argument("--iterations", type=int, default=10)
+    parser.add_argument("--repeats", type=int, default=5, help="timed chunks (median reported)")
+    parser.add_argument(
+        "--end-to-end",
+        type=int,
+        default=0,
+        metavar="ITERATIONS",
+        help="also time `lvmarl train` processes of this many iterations (0: skip)",
+    )
+    parser.add_argument("--env", default="mpe/simple_spread")
+    parser.add_argument(
+        "--side-by-side",
+        action="store_true",
+        help="compile every algorithm and setting in this one process and time their chunks "
+        "in turns (no peak memory per measurement)",
+    )
+    parser.add_argument("--one", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.side_by_side and args.end_to_end:
+        parser.error("--end-to-end times processes of their own; leave out --side-by-side")
+    if args.one:
+        algo, setting = args.one.split(":")
+        print(json.dumps(measure(algo, setting, args.iterations, args.env, args.repeats)))
+        return
+    if args.side_by_side:
+        entries = [(a, s) for s in args.settings.split(",") for a in args.algos.split(",")]
+        results = side_by_side(entries, args.iterations, args.env, args.repeats)
+    else:
+        results = in_subprocesses(args)
     import jax
 
     print(
