@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import jax
@@ -81,9 +82,10 @@ def test_the_table_names_the_paper_figures():
 
 
 def _steps(spec: Experiment, budget: str, panel: str, algo: str) -> int:
-    """What the table says a run trains: the budget's steps, else the preset's, else the
-    default."""
-    steps = spec.budgets[budget].steps
+    """What the table says a run trains: the panel's or the budget's steps, else the preset's,
+    else the default."""
+    steps = spec.budgets[budget].panel_keys.get(panel, {}).get("total_steps")
+    steps = spec.budgets[budget].steps if steps is None else steps
     if steps is not None:
         return steps
     return int(preset_for(algo, spec.panels[panel]["env"]).get("total_steps", DEFAULT_STEPS))
@@ -113,7 +115,8 @@ def test_every_grid_plans_at_every_budget(name, tmp_path):
             for run in sweep.runs:
                 config = run.config
                 assert config.env == spec.panels[panel]["env"]
-                assert config.seeds == spec.budgets[budget].seeds
+                seeds = spec.budgets[budget].panel_keys.get(panel, {}).get("seeds")
+                assert config.seeds == (seeds or spec.budgets[budget].seeds)
                 assert config.total_steps == _steps(spec, budget, panel, config.algo)
                 for key, value in spec.keys.items():
                     assert getattr(config, key) == value
@@ -134,7 +137,7 @@ def test_budgets_scale_down_steps_seeds_and_runs():
     for spec in EXPERIMENTS.values():
         if spec.theory:
             continue
-        small, medium, paper = (spec.budgets[b] for b in BUDGETS)
+        small, medium, paper = (spec.budgets[b] for b in ("small", "medium", "paper"))
         assert small.seeds <= medium.seeds <= paper.seeds, spec.name
         assert runs_of(spec, "small") <= runs_of(spec, "medium") <= runs_of(spec, "paper")
         for lower, higher in (("small", "medium"), ("medium", "paper")):
@@ -353,3 +356,40 @@ def test_the_theory_experiment_runs_the_theory_commands(tiny_table, tmp_path, ca
     assert (tmp_path / "converge" / "converge.png").is_file()
     assert f"prop1: figure {tmp_path / 'prop1' / 'prop1.png'}" in printed
     assert json.loads((tmp_path / "experiment.json").read_text())["jobs"]["converge"]
+
+
+def test_the_paper_budget_trains_the_tasks_the_paper_names():
+    def tasks(name: str) -> set[str]:
+        spec = EXPERIMENTS[name]
+        return {spec.panels[p]["env"] for p in spec.panel_names("paper")}
+
+    # Figs. 5-6 (and Fig. 1's two of them), Fig. 8's "two tested environments", Fig. 9's maps
+    assert tasks("paper/variance") == {
+        f"mamujoco/{t}" for t in ("Walker2d-6x1", "HalfCheetah-6x1", "Ant-8x1", "Humanoid-17x1")
+    }
+    assert tasks("paper/fixed_order") == {"mamujoco/Walker2d-6x1", "mamujoco/Humanoid-17x1"}
+    assert tasks("paper/sharing") == {"smax/8m_vs_9m", "smax/2M7m_vs_3M8m", "smax/6h_vs_8z"}
+
+
+def _cpu_runs(name: str, panel: str, tmp_path) -> list:
+    plan = plan_experiment(name, ExperimentConfig(budget="cpu", out=str(tmp_path / name)))
+    return [replace(r.config, out="") for r in plan.sweeps[panel].runs]
+
+
+def test_the_cpu_budget_reuses_the_random_order_20_thread_runs(tmp_path):
+    # paper/threads and paper/fixed_order at budget=cpu train only what paper/variance's
+    # HalfCheetah-6x1 runs do not: their n_envs=20, random-order runs are the same configurations
+    variance = _cpu_runs("paper/variance", "HalfCheetah-6x1", tmp_path)
+    threads = _cpu_runs("paper/threads", "HalfCheetah-6x1", tmp_path)
+    fixed = _cpu_runs("paper/fixed_order", "HalfCheetah-6x1", tmp_path)
+    assert {c.n_envs for c in threads} == {10, 5} and {c.fixed_order for c in fixed} == {True}
+    for config in variance:
+        assert config.n_envs == 20 and not config.fixed_order
+        assert config.total_steps == 1_000_000 and config.seeds == 2
+        same_algo = [c for c in threads + fixed if c.algo == config.algo]
+        assert len(same_algo) == 3
+        for other in same_algo:
+            assert replace(other, n_envs=20, fixed_order=False) == config
+    humanoid = _cpu_runs("paper/variance", "Humanoid-17x1", tmp_path)
+    assert {(c.total_steps, c.seeds) for c in humanoid} == {(500_000, 1)}
+    assert {c.algo for c in humanoid} == {"clip_happo", "happo"}

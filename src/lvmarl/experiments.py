@@ -25,7 +25,7 @@ from typing import Any, Literal
 
 from lvmarl.config import ConfigError, build, field
 
-BUDGETS = ("small", "medium", "paper")
+BUDGETS = ("small", "medium", "paper", "cpu")
 # The paper trains 1e7 environment steps per run (docs/algorithms.md, "Defaults and presets").
 PAPER_STEPS = 10_000_000
 # The repository does not record the paper's seed count; five is our choice for budget=paper.
@@ -45,23 +45,31 @@ MAMUJOCO_TASKS = (
     "ManySegmentSwimmer-20x1",
 )
 SMAX_MAPS = ("3m", "8m_vs_9m", "27m_vs_30m", "3s5z_vs_3s6z", "6h_vs_8z", "3s_vs_5z", "2M7m_vs_3M8m")
+# budget=cpu: what docs/results.md shows, sized for one 2-core machine (docs/results.md)
+CPU_STEPS = 1_000_000
+CPU_SEEDS = 2
 # What a small budget trains with on a 2-core CPU: networks 64x64 and an evaluation every five
 # iterations, so that a few hundred thousand steps still give a curve of many points.
 SMALL_KEYS: dict[str, Any] = {"hidden": [64, 64], "eval_interval": 5}
+PAPER_THEORY = {"prop1": {"samples": 100_000}, "converge": {"K": (10, 30, 100, 300, 1000)}}
 
 
 @dataclass(frozen=True)
 class Budget:
     """How much one budget trains: ``steps`` per seed (None: each configuration's preset, or
     the training default where it has none), ``seeds`` side by side in each run, the
-    ``panels`` it covers (None: all), and training ``keys`` that replace the experiment's (a
-    list for a grid key replaces that key's values). For ``paper/theory``: ``theory`` holds
-    the keys of each theory command instead."""
+    ``panels`` it covers (None: all), training ``keys`` that replace the experiment's (a
+    list for a grid key replaces that key's values), ``panel_keys`` that replace those of one
+    panel (``total_steps`` and ``seeds`` included), and the ``hours`` it is expected to take
+    on one 2-core machine (None: not measured). For ``paper/theory``: ``theory`` holds the
+    keys of each theory command instead."""
 
     steps: int | None = None
     seeds: int = 1
     panels: tuple[str, ...] | None = None
     keys: Mapping[str, Any] = dataclass_field(default_factory=dict)
+    panel_keys: Mapping[str, Mapping[str, Any]] = dataclass_field(default_factory=dict)
+    hours: float | None = None
     theory: Mapping[str, Mapping[str, Any]] = dataclass_field(default_factory=dict)
 
 
@@ -115,6 +123,7 @@ class Experiment:
         if spec.steps is not None:
             values["total_steps"] = spec.steps
         values["seeds"] = spec.seeds
+        values.update(spec.panel_keys.get(panel, {}))
         return values
 
 
@@ -131,15 +140,26 @@ def _mamujoco_panels(tasks=MAMUJOCO_TASKS) -> dict[str, dict[str, Any]]:
 
 
 SPREAD = {"simple_spread": {"env": "mpe/simple_spread"}}
-ABLATION_TASKS = ("HalfCheetah-6x1", "Walker2d-6x1")
+# Figs. 5-6 name these four tasks; Fig. 1 the last two of them.
+VARIANCE_TASKS = ("Walker2d-6x1", "HalfCheetah-6x1", "Ant-8x1", "Humanoid-17x1")
+# Fig. 7 (fewer threads): the paper names only HalfCheetah-6x1 of its six tasks; the second
+# task is our choice.
+THREADS_TASKS = ("HalfCheetah-6x1", "Walker2d-6x1")
+# Fig. 8 (fixed order): "the two tested environments", Humanoid-17x1 and Walker2d-6x1; budget
+# cpu runs HalfCheetah-6x1 beside the random-order runs of paper/variance.
+FIXED_ORDER_TASKS = ("HalfCheetah-6x1", "Walker2d-6x1", "Humanoid-17x1")
+# Fig. 9 (parameter sharing): the paper's three SMAC maps (MMM2 by its SMAX stand-in).
+SHARING_MAPS = ("8m_vs_9m", "2M7m_vs_3M8m", "6h_vs_8z")
 
 
-def _ablation_budgets() -> dict[str, Budget]:
-    """MaMuJoCo at the paper's budget; simple_spread below it (a CPU trains MuJoCo slowly)."""
+def _ablation_budgets(paper: tuple[str, ...], medium: str, cpu: Budget) -> dict[str, Budget]:
+    """The paper's panels at its budget, ``medium`` beside simple_spread below it, and the
+    one-machine budget ``cpu``."""
     return {
         "small": Budget(300_000, 3, panels=("simple_spread",), keys=SMALL_KEYS),
-        "medium": Budget(2_000_000, 3, panels=("simple_spread", "HalfCheetah-6x1")),
-        "paper": Budget(None, PAPER_SEEDS, panels=ABLATION_TASKS),
+        "medium": Budget(2_000_000, 3, panels=("simple_spread", medium)),
+        "paper": Budget(None, PAPER_SEEDS, panels=paper),
+        "cpu": cpu,
     }
 
 
@@ -166,6 +186,13 @@ EXPERIMENTS: dict[str, Experiment] = {
                     panels=("simple_spread-continuous", "simple_spread-discrete"),
                 ),
                 "paper": Budget(PAPER_STEPS, PAPER_SEEDS),
+                # the paper's Fig. 4: the three tasks with continuous actions
+                "cpu": Budget(
+                    CPU_STEPS,
+                    CPU_SEEDS,
+                    panels=tuple(p for p in _mpe_panels() if p.endswith("-continuous")),
+                    hours=1.5,
+                ),
             },
         ),
         Experiment(
@@ -186,6 +213,14 @@ EXPERIMENTS: dict[str, Experiment] = {
                 ),
                 # the presets' steps: 1e7, 2e7 for ManySegmentSwimmer-20x1
                 "paper": Budget(None, PAPER_SEEDS),
+                # clip_happo and happo on this task are paper/variance's budget=cpu runs
+                "cpu": Budget(
+                    CPU_STEPS,
+                    CPU_SEEDS,
+                    panels=("HalfCheetah-6x1",),
+                    keys={"algo": ["clip_hatrpo", "hatrpo", "mappo"]},
+                    hours=1.5,
+                ),
             },
         ),
         Experiment(
@@ -198,16 +233,27 @@ EXPERIMENTS: dict[str, Experiment] = {
                 "small": Budget(300_000, 3, panels=("3m",), keys={**SMALL_KEYS, "algo": list(SIX)}),
                 "medium": Budget(2_000_000, 3, panels=("3m", "8m_vs_9m", "3s_vs_5z")),
                 "paper": Budget(PAPER_STEPS, PAPER_SEEDS),
+                "cpu": Budget(
+                    CPU_STEPS,
+                    CPU_SEEDS,
+                    panels=("3m", "27m_vs_30m"),
+                    keys={"algo": ["clip_happo", "happo", "clip_hatrpo", "hatrpo", "mappo"]},
+                    panel_keys={
+                        "27m_vs_30m": {
+                            "algo": ["clip_happo", "happo"],
+                            "total_steps": 300_000,
+                            "seeds": 1,
+                        }
+                    },
+                    hours=2.5,
+                ),
             },
         ),
         Experiment(
             name="paper/variance",
             figure="Figs. 1, 5, 6",
             description="weighted-advantage variance by update position, HAPPO against clip-HAPPO",
-            panels={
-                **SPREAD,
-                **_mamujoco_panels(("Humanoid-17x1", "ManySegmentSwimmer-20x1")),
-            },
+            panels={**SPREAD, **_mamujoco_panels(VARIANCE_TASKS)},
             grid={"algo": ("clip_happo", "happo", "clip_hatrpo", "hatrpo")},
             figure_file="variance_by_position.png",
             budgets={
@@ -218,8 +264,14 @@ EXPERIMENTS: dict[str, Experiment] = {
                     keys={**SMALL_KEYS, "algo": list(HAPPO_PAIR)},
                 ),
                 "medium": Budget(2_000_000, 3, panels=("simple_spread", "Humanoid-17x1")),
-                "paper": Budget(
-                    None, PAPER_SEEDS, panels=("Humanoid-17x1", "ManySegmentSwimmer-20x1")
+                "paper": Budget(None, PAPER_SEEDS, panels=VARIANCE_TASKS),
+                "cpu": Budget(
+                    CPU_STEPS,
+                    CPU_SEEDS,
+                    panels=VARIANCE_TASKS,
+                    keys={"algo": list(HAPPO_PAIR)},
+                    panel_keys={"Humanoid-17x1": {"total_steps": 500_000, "seeds": 1}},
+                    hours=3.0,
                 ),
             },
         ),
@@ -227,26 +279,53 @@ EXPERIMENTS: dict[str, Experiment] = {
             name="paper/threads",
             figure="Fig. 7",
             description="fewer rollout threads (n_envs 20, 10, 5), HAPPO and clip-HAPPO",
-            panels={**SPREAD, **_mamujoco_panels(ABLATION_TASKS)},
+            panels={**SPREAD, **_mamujoco_panels(THREADS_TASKS)},
             grid={"algo": HAPPO_PAIR, "n_envs": (20, 10, 5)},
-            budgets=_ablation_budgets(),
+            # n_envs=20 on HalfCheetah-6x1 is paper/variance's budget=cpu panel
+            budgets=_ablation_budgets(
+                THREADS_TASKS,
+                "HalfCheetah-6x1",
+                Budget(
+                    CPU_STEPS,
+                    CPU_SEEDS,
+                    panels=("HalfCheetah-6x1",),
+                    keys={"n_envs": [10, 5]},
+                    hours=2.0,
+                ),
+            ),
         ),
         Experiment(
             name="paper/fixed_order",
             figure="Fig. 8",
             description="a fixed update order against a random one, HAPPO and clip-HAPPO",
-            panels={**SPREAD, **_mamujoco_panels(ABLATION_TASKS)},
+            panels={**SPREAD, **_mamujoco_panels(FIXED_ORDER_TASKS)},
             grid={"algo": HAPPO_PAIR, "fixed_order": (False, True)},
-            budgets=_ablation_budgets(),
+            # the random order (fixed_order=false) on HalfCheetah-6x1 is paper/variance's
+            budgets=_ablation_budgets(
+                FIXED_ORDER_TASKS[1:],
+                "Walker2d-6x1",
+                Budget(
+                    CPU_STEPS,
+                    CPU_SEEDS,
+                    panels=("HalfCheetah-6x1",),
+                    keys={"fixed_order": [True]},
+                    hours=0.7,
+                ),
+            ),
         ),
         Experiment(
             name="paper/sharing",
             figure="Fig. 9",
             description="one shared actor: HAPPO and clip-HAPPO interleaved, MAPPO, CoPPO",
-            panels={**SPREAD, **_mamujoco_panels(ABLATION_TASKS)},
+            panels={**SPREAD, **{m: {"env": f"smax/{m}"} for m in SHARING_MAPS}},
             grid={"algo": ("clip_happo", "happo", "mappo", "coppo")},
             keys={"share_actor": True},
-            budgets=_ablation_budgets(),
+            # the paper's SMAC maps are beyond one CPU; budget=cpu shares on simple_spread
+            budgets=_ablation_budgets(
+                SHARING_MAPS,
+                "8m_vs_9m",
+                Budget(CPU_STEPS, CPU_SEEDS, panels=("simple_spread",), hours=0.5),
+            ),
         ),
         Experiment(
             name="paper/theory",
@@ -266,12 +345,8 @@ EXPERIMENTS: dict[str, Experiment] = {
                 "medium": Budget(
                     theory={"prop1": {"samples": 50_000}, "converge": {"K": (10, 30, 100, 300)}}
                 ),
-                "paper": Budget(
-                    theory={
-                        "prop1": {"samples": 100_000},
-                        "converge": {"K": (10, 30, 100, 300, 1000)},
-                    }
-                ),
+                "paper": Budget(theory=PAPER_THEORY),
+                "cpu": Budget(theory=PAPER_THEORY, hours=0.05),
             },
         ),
     )
@@ -282,8 +357,10 @@ EXPERIMENTS: dict[str, Experiment] = {
 class ExperimentConfig:
     """The keys of ``lvmarl experiment NAME``."""
 
-    budget: Literal["small", "medium", "paper"] = field(
-        "small", "how much to train: small (a laptop), medium, paper (the paper's steps)"
+    budget: Literal["small", "medium", "paper", "cpu"] = field(
+        "small",
+        "how much to train: small (a laptop), medium, paper (the paper's steps), cpu (what "
+        "docs/results.md shows, on one 2-core machine)",
     )
     out: str = field("", "the experiment folder (default: runs/experiments/<name>/<budget>)")
     panels: tuple[str, ...] = field(
@@ -475,20 +552,28 @@ def _count(values: Mapping[str, Any], key: str) -> int:
 
 
 def _steps(spec: Experiment, budget: str) -> str:
-    """The steps per seed of ``budget``: its own, or the range the presets give."""
+    """The steps per seed of ``budget``'s runs: one value, or the range its panels and the
+    presets give."""
     from lvmarl.training.config import TrainConfig, preset_for
 
-    steps = spec.budget(budget).steps
-    if steps is not None:
-        return f"{steps:.0e}".replace("e+0", "e")
     default = TrainConfig.__dataclass_fields__["total_steps"].default
-    found = set()
+    found, presets = set(), False
     for panel in spec.panel_names(budget):
         values = spec.panel_values(panel, budget)
+        if "total_steps" in values:
+            found.add(values["total_steps"])
+            continue
+        presets = True
         for algo in values.get("algo", [TrainConfig.__dataclass_fields__["algo"].default]):
             found.add(preset_for(algo, values["env"]).get("total_steps", default))
     shown = [f"{s:.0e}".replace("e+0", "e") for s in sorted(found)]
-    return "-".join(shown) + " (presets)"
+    return "-".join(shown) + (" (presets)" if presets else "")
+
+
+def _seeds(spec: Experiment, budget: str) -> str:
+    """The seeds of ``budget``'s runs: one count, or the range over its panels."""
+    found = sorted({spec.panel_values(p, budget)["seeds"] for p in spec.panel_names(budget)})
+    return "-".join(map(str, found))
 
 
 def runs_of(spec: Experiment, budget: str) -> int:
@@ -508,7 +593,9 @@ def describe_budget(spec: Experiment, budget: str) -> str:
             f"{command} " + " ".join(f"{k}={_text(v)}" for k, v in keys.items())
             for command, keys in b.theory.items()
         )
-    return f"{_steps(spec, budget)} steps x {b.seeds} seeds x {runs_of(spec, budget)} runs"
+    hours = "" if b.hours is None else f", about {b.hours:g} h on 2 cores"
+    runs = runs_of(spec, budget)
+    return f"{_steps(spec, budget)} steps x {_seeds(spec, budget)} seeds x {runs} runs{hours}"
 
 
 def _text(value: Any) -> str:
