@@ -39,6 +39,8 @@ commands:
   experiment NAME    one of the paper's figures: its sweep (budget=small|medium|paper), then
                      its report; again: skip what is finished, redo the report
   experiment list    the named experiments, their grids and budgets
+  results            docs/results.md and its figures, from the reduced data of the
+                     budget=cpu experiments (runs=DIR: reduce their finished panels first)
   list               the algorithms and environments
   help [command]     the keys of a command, with defaults
 
@@ -277,6 +279,18 @@ def _experiment(argv: Sequence[str]) -> int:
     return experiments.run_experiment(plan, backend)
 
 
+def _results(argv: Sequence[str]) -> int:
+    from lvmarl.analysis.results_page import ResultsConfig, run_results
+    from lvmarl.analysis.runs import RunError
+
+    try:
+        config = build(ResultsConfig, parse_assignments(argv))
+        run_results(config)
+    except (ValueError, RunError) as error:  # ConfigError included
+        return _error(str(error))
+    return 0
+
+
 def _theory(argv: Sequence[str]) -> int:
     from lvmarl.theory import commands
 
@@ -337,6 +351,10 @@ def _help(argv: Sequence[str]) -> int:
         from lvmarl.experiments import ExperimentConfig
 
         cls = ExperimentConfig
+    elif argv[0] == "results":
+        from lvmarl.analysis.results_page import ResultsConfig
+
+        cls = ResultsConfig
     elif argv[0] == "theory" and len(argv) > 1 and argv[1] in ("prop1", "converge"):
         from lvmarl.theory import commands
 
@@ -344,7 +362,7 @@ def _help(argv: Sequence[str]) -> int:
     else:
         return _error(
             f"no help for {' '.join(argv)!r}; try: train, eval, sweep, plot, report, theory prop1, "
-            "theory converge, experiment"
+            "theory converge, experiment, results"
         )
     for key, default, text in describe(cls):
         print(f"  {key:24s} {default:28s} {text}")
@@ -380,13 +398,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _analysis(command, rest)
     if command == "experiment":
         return _experiment(rest)
+    if command == "results":
+        return _results(rest)
     if command == "list":
         return _list()
     if command == "help":
         return _help(rest)
     return _error(
         f"unknown command {command!r}; valid choices: train, eval, theory, list, help, sweep, "
-        "plot, report, experiment"
+        "plot, report, experiment, results"
     )
 
 

@@ -152,16 +152,17 @@ def position_columns(group: Group, prefixes: tuple[str, ...] = ("adv_var", "adv_
     return []
 
 
+def tail_mean(values: np.ndarray, tail: float = 0.25) -> float:
+    """The mean of the finite entries of ``values`` over their last ``tail`` fraction (at least
+    one entry; NaN when none is finite): the "final" value of a noisy diagnostic."""
+    values = np.asarray(values, float)
+    values = values[np.isfinite(values)]
+    if not len(values):
+        return math.nan
+    count = max(1, int(math.ceil(tail * len(values))))
+    return float(np.mean(values[-count:]))
+
+
 def tail_means(group: Group, column: str, tail: float = 0.25) -> np.ndarray:
-    """Per seed, the mean of ``column`` over the last ``tail`` fraction of its logged
-    iterations (at least one): the "final" value of a noisy per-iteration diagnostic."""
-    out = []
-    for sample in group.samples:
-        values = sample.column(column)
-        values = values[np.isfinite(values)]
-        if not len(values):
-            out.append(math.nan)
-            continue
-        count = max(1, int(math.ceil(tail * len(values))))
-        out.append(float(np.mean(values[-count:])))
-    return np.array(out)
+    """Per seed, ``tail_mean`` of ``column`` over its logged iterations."""
+    return np.array([tail_mean(sample.column(column), tail) for sample in group.samples])
