@@ -2,10 +2,10 @@
 
 ``EXPERIMENTS`` is the one table of them. An experiment has panels (one task each, with the keys
 that set it apart, such as ``action_space``), a grid swept within every panel (the algorithms
-and, for an ablation, the key it varies), keys common to all of its runs, and three budgets:
+and, for an ablation, the key it varies), keys common to all of its runs, and four budgets:
 ``paper`` (the paper's steps, every panel), ``medium`` and ``small`` (fewer steps, seeds and
-panels, and smaller networks where it says so). ``paper/theory`` runs the theory commands
-instead of training.
+panels, and smaller networks where it says so), and ``cpu`` (what docs/results.md shows, on one
+2-core machine). ``paper/theory`` runs the theory commands instead of training.
 
 Each panel is an ordinary sweep (``lvmarl.sweep``) in ``OUT/<panel>/``, so a second call skips
 the finished runs, resumes the interrupted ones and retries the failed ones, locally or on Ray;
