@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import stat
+
 import jax
 import pytest
 
 from lvmarl.training import compile_cache
+from lvmarl.training.trusted_folder import UntrustedFolderWarning
 
 KEYS = (
     "jax_enable_compilation_cache",
@@ -76,3 +79,45 @@ def test_the_command_line_turns_the_cache_on_before_building_the_task(
     assert code == 2 and "stop before the task is built" in capsys.readouterr().err
     assert seen == {"folder": str(folder), "enabled": True}
     assert not (tmp_path / "run").exists()
+
+
+def test_folders_are_created_for_this_user_alone(tmp_path, restore_jax_config):
+    folder = tmp_path / "a" / "b"
+    assert compile_cache.configure(str(folder)) == str(folder)
+    assert [stat.S_IMODE(p.stat().st_mode) for p in (tmp_path / "a", folder)] == [0o700, 0o700]
+
+
+@pytest.mark.parametrize("mode", [0o777, 0o770, 0o1777])
+def test_a_folder_others_can_write_to_is_not_used(tmp_path, restore_jax_config, mode):
+    """Even with the sticky bit: others could add executables under the cache's names."""
+    folder = tmp_path / "shared"
+    folder.mkdir()
+    folder.chmod(mode)
+    with pytest.warns(UntrustedFolderWarning, match=f"{folder}: others can write to it"):
+        assert compile_cache.configure(str(folder)) is None
+    assert not jax.config.jax_enable_compilation_cache
+
+
+def test_a_folder_under_one_others_can_write_to_is_not_used(tmp_path, restore_jax_config):
+    """Whoever can write above the folder can rename it and put another in its place; the
+    sticky bit (/tmp) forbids that, so such a folder above is accepted."""
+    for mode, used in ((0o777, False), (0o1777, True)):
+        above = tmp_path / f"above-{mode:o}"
+        above.mkdir()
+        above.chmod(mode)
+        folder = above / "cache"
+        if used:
+            assert compile_cache.configure(str(folder)) == str(folder)
+        else:
+            with pytest.warns(UntrustedFolderWarning, match=f"{above}: others can write"):
+                assert compile_cache.configure(str(folder)) is None
+
+
+def test_a_link_to_a_folder_others_can_write_to_is_not_used(tmp_path, restore_jax_config):
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    shared.chmod(0o777)
+    link = tmp_path / "mine"
+    link.symlink_to(shared)
+    with pytest.warns(UntrustedFolderWarning, match=f"{shared}: others can write"):
+        assert compile_cache.configure(str(link)) is None

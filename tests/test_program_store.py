@@ -3,6 +3,11 @@ same shapes loads its lowered program instead of tracing it, and computes the sa
 
 from __future__ import annotations
 
+import json
+import pickle
+import stat
+import subprocess
+import sys
 from dataclasses import replace
 from pathlib import Path
 from typing import NamedTuple
@@ -17,6 +22,7 @@ from lvmarl.training import program_store
 from lvmarl.training.config import TrainConfig
 from lvmarl.training.loop import train
 from lvmarl.training.program_store import ProgramStore, compile_program, store_for
+from lvmarl.training.trusted_folder import UntrustedFolderWarning
 
 TINY = dict(n_envs=4, rollout_len=25, hidden=(16, 16), ppo_epochs=1, critic_epochs=1)
 
@@ -147,3 +153,156 @@ def test_entry_that_does_not_fit_is_traced_again_and_replaced(tmp_path, monkeypa
     again = ProgramStore(tmp_path, "i")
     compile_program(again, "f", traced_function, *small)
     assert again.loaded == ["f"] and not list(tmp_path.glob("*.tmp"))
+
+
+class _Planted:
+    """Unpickling this creates the marker file: a stand-in for code planted in the folder."""
+
+    def __init__(self, marker: Path):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (open, (str(self.marker), "w"))
+
+
+def test_a_pickle_planted_in_the_store_is_never_run(tmp_path, store_on, monkeypatch):
+    exported = count_exports(monkeypatch)
+    marker = tmp_path / "the planted code ran"
+    planted = pickle.dumps(_Planted(marker))
+    cache = tmp_path / "cache"
+    config = build(TrainConfig, dict(TINY, env="majority/2", total_steps=100))
+    store = store_for(config, str(cache))
+    args = arguments()
+    store.trusted()  # creates the folder
+    entry = store._path("f", *jax.tree.flatten(args))
+    entry.write_bytes(planted)
+    entry.chmod(0o600)
+    # where the first format kept its pickles, under the names it gave them
+    old = cache / "programs"
+    old.mkdir(mode=0o700)
+    (old / entry.name).write_bytes(planted)
+    out = compile_program(store, "f", traced_function, *args)(*args)
+    again = store_for(config, str(cache))
+    compile_program(again, "f", traced_function, *args)
+    assert not marker.exists()
+    assert exported == ["f"] and store.loaded == [] and again.loaded == ["f"]
+    assert entry.read_bytes().startswith(program_store.MAGIC)
+    np.testing.assert_array_equal(out.scaled["x"], 2.0 * args[1])
+
+
+def test_entries_are_written_for_this_user_alone(tmp_path, store_on):
+    config = build(TrainConfig, dict(TINY, env="majority/2", total_steps=100))
+    store = store_for(config, str(tmp_path / "cache"))
+    args = arguments()
+    compile_program(store, "f", traced_function, *args)
+    (entry,) = store.folder.glob("*.bin")
+    assert stat.S_IMODE(store.folder.stat().st_mode) == 0o700
+    assert stat.S_IMODE(entry.stat().st_mode) == 0o600
+    line = entry.read_bytes()[len(program_store.MAGIC) :].split(b"\n", 1)[0]
+    header = json.loads(line)
+    assert header["format"] == 2 and header["name"] == "f"
+    assert header["versions"] == {"jax": jax.__version__, "jaxlib": jax.lib.__version__}
+    assert header["inputs"]["leaves"] == [[[3], "float32"], [[3, 3], "float32"], [[3], "float32"]]
+    assert header["outputs"]["tree"]["type"] == f"{Pair.__module__}:Pair"
+
+
+def _entry_parts(path: Path) -> tuple[dict, bytes]:
+    data = path.read_bytes()[len(program_store.MAGIC) :]
+    line, program = data.split(b"\n", 1)
+    return json.loads(line), program
+
+
+def _write_entry(path: Path, header: dict, program: bytes) -> None:
+    path.write_bytes(program_store.MAGIC + json.dumps(header).encode() + b"\n" + program)
+
+
+@pytest.mark.parametrize(
+    "change",
+    [
+        "program",  # a byte of the program changed: the checksum differs
+        "sources",  # written by other sources of lvmarl
+        "jax",  # written by another jax
+        "outputs' type",  # the outputs' tree names a type that is no container
+        "outputs' count",  # a tree with another number of leaves than the program's outputs
+        "permissions",  # the entry is writable by other users
+    ],
+)
+def test_an_entry_that_fails_its_checks_is_traced_again(tmp_path, monkeypatch, change):
+    exported = count_exports(monkeypatch)
+    args = arguments()
+    compile_program(ProgramStore(tmp_path, "i"), "f", traced_function, *args)
+    (entry,) = tmp_path.glob("*.bin")
+    header, program = _entry_parts(entry)
+    if change == "program":
+        program = program[:-1] + bytes([program[-1] ^ 1])
+    elif change == "sources":
+        header["code"] = "0" * 64
+    elif change == "jax":
+        header["versions"]["jax"] = "0.0.1"
+    elif change == "outputs' type":
+        header["outputs"]["tree"]["type"] = "subprocess:Popen"
+    elif change == "outputs' count":
+        header["outputs"]["tree"]["children"].append("*")
+    _write_entry(entry, header, program)
+    entry.chmod(0o666 if change == "permissions" else 0o600)
+    store = ProgramStore(tmp_path, "i")
+    out = compile_program(store, "f", traced_function, *args)(*args)
+    assert exported == ["f", "f"] and store.loaded == []
+    np.testing.assert_array_equal(out.scaled["x"], 2.0 * args[1])
+
+
+def test_a_store_folder_others_can_write_to_is_not_used(tmp_path, monkeypatch):
+    exported = count_exports(monkeypatch)
+    args = arguments()
+    compile_program(ProgramStore(tmp_path, "i"), "f", traced_function, *args)
+    before = sorted(tmp_path.iterdir())
+    tmp_path.chmod(0o777)
+    store = ProgramStore(tmp_path, "i")
+    try:
+        with pytest.warns(UntrustedFolderWarning, match="others can write to it"):
+            out = compile_program(store, "f", traced_function, *args)(*args)
+    finally:
+        tmp_path.chmod(0o700)
+    # compiled directly: neither read (the entry there is not loaded) nor written
+    assert exported == ["f"] and store.loaded == [] and sorted(tmp_path.iterdir()) == before
+    np.testing.assert_array_equal(out.total, np.asarray(args[0]["w"]) @ args[1] + 1.0)
+
+
+SECOND_START = """
+import json, sys
+from pathlib import Path
+from lvmarl.training import program_store
+from lvmarl.training.config import make_config
+from lvmarl.training.loop import train
+
+loaded = []
+compile_through_store = program_store.ProgramStore.compile
+
+def compile_and_note(self, name, fn, *args):
+    run = compile_through_store(self, name, fn, *args)
+    loaded.extend(self.loaded[len(loaded):])
+    return run
+
+program_store.ProgramStore.compile = compile_and_note
+values = json.loads(sys.argv[1])
+train(make_config(values), Path(values["out"]), store_programs=True)
+print(json.dumps(sorted(loaded)))
+"""
+
+
+def test_a_second_process_loads_the_programs_and_repeats_the_numbers(tmp_path, store_on):
+    """In a fresh interpreter: the header's checks pass and every output type is found again
+    by its name."""
+    values = dict(TINY, env="majority/2", total_steps=100, eval_episodes=2, progress=False)
+    values["compile_cache"] = str(tmp_path / "cache")
+    first = tmp_path / "first"
+    train(build(TrainConfig, dict(values, out=str(first))), first, store_programs=True)
+    keys = json.dumps(dict(values, out=str(tmp_path / "second")))
+    done = subprocess.run(
+        [sys.executable, "-c", SECOND_START, keys], capture_output=True, text=True, check=True
+    )
+    folder = tmp_path / "cache" / program_store.FOLDER_NAME
+    stored = sorted(path.stem.rpartition("-")[0] for path in folder.glob("*.bin"))
+    assert len(stored) == 4 and json.loads(done.stdout.splitlines()[-1]) == stored
+    second = (tmp_path / "second" / "metrics.csv").read_text()
+    assert (first / "metrics.csv").read_text() == second

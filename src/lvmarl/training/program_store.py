@@ -10,9 +10,18 @@ loads the program and compiles it, which the persistent cache answers. Results a
 with and without the store: the same program is compiled either way.
 
 ``lvmarl train`` uses it for built-in tasks only (a task of one's own can change without any of
-these sources changing), in a ``programs`` folder inside the compile cache's, and not when the
+these sources changing), in a ``programs-2`` folder inside the compile cache's, and not when the
 cache is off. ``LVMARL_PROGRAM_STORE=off`` turns it off: code that patches lvmarl's functions
 at run time changes programs the key cannot see.
+
+An entry holds no Python code and nothing is unpickled: it is ``MAGIC``, one line of JSON (the
+header) and the serialized export. The header is checked before the program is read: the
+format, the jax and jaxlib versions, the digest of lvmarl's sources, the entry's name and key,
+the inputs' tree and shapes, the outputs' shapes and the program's SHA-256. The outputs' tree is
+rebuilt from plain data (``tree_description.py``). Only a folder that no other user can write
+to is read or written (``trusted_folder.py``), only files of this user's that no one else can
+write to are read, and entries are written with permissions 0600. Entries of the earlier format
+(pickles, in ``programs/``) are never opened.
 """
 
 from __future__ import annotations
@@ -20,10 +29,11 @@ from __future__ import annotations
 import functools
 import hashlib
 import importlib.metadata
+import json
 import os
-import pickle
 import tempfile
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -31,12 +41,24 @@ import jax
 from jax import export
 
 import lvmarl
+from lvmarl.training import tree_description
+from lvmarl.training.trusted_folder import (
+    FILE_MODE,
+    make_private_folder,
+    read_private_file,
+    warn_untrusted,
+)
 
 STORE_ENV = "LVMARL_PROGRAM_STORE"
-FOLDER_NAME = "programs"
+# A new format gets a new folder: the entries of the first format (pickles) stay unread there.
+FOLDER_NAME = "programs-2"
 # What traces our programs besides lvmarl itself; their versions are part of every key.
 _LIBRARIES = ("jax", "jaxlib", "jaxmarl", "flax", "optax", "chex", "numpy")
-_FORMAT = 1
+_FORMAT = 2
+# The first bytes of an entry; the JSON header follows on one line, then the program.
+MAGIC = b"lvmarl program store entry\n"
+# A header is a few kilobytes; a longer first line is no header.
+_MAX_HEADER = 1 << 20
 
 # Keys of the configuration that only the host loop reads (the seed only makes the keys that the
 # programs are given): runs differing only in them share their programs.
@@ -92,6 +114,74 @@ def _code_digest() -> str:
     return digest.hexdigest()
 
 
+def _avals(values: list[Any]) -> list[list[Any]]:
+    """Shapes and dtypes, as the header writes them: [[shape, dtype], ...]."""
+    return [[list(x.shape), str(x.dtype)] for x in values]
+
+
+def _versions() -> dict[str, str]:
+    return {"jax": jax.__version__, "jaxlib": _version("jaxlib")}
+
+
+@dataclass(frozen=True)
+class Entry:
+    """A read and checked entry: its header and the program, with the outputs' tree."""
+
+    header: dict[str, Any]
+    exported: export.Exported
+    out_tree: Any
+
+    def fits(self, leaves: list[Any], in_tree: Any) -> bool:
+        """Whether the program takes these inputs (flattened ``leaves``, ``in_tree``)."""
+        inputs = self.header["inputs"]
+        return inputs == {"tree": str(in_tree), "leaves": _avals(leaves)} and _avals(
+            list(self.exported.in_avals)
+        ) == _avals(leaves)
+
+
+def _header_problem(header: Any, name: str, key: str) -> str | None:
+    """Why ``header`` is not that of this version's entry ``name``-``key`` (None: it is)."""
+    if not isinstance(header, dict):
+        return "no header"
+    expected = {"format": _FORMAT, "name": name, "key": key, "versions": _versions()}
+    for field_name, value in expected.items():
+        if header.get(field_name) != value:
+            return f"another {field_name}"
+    if header.get("code") != _code_digest():
+        return "other sources"
+    for field_name in ("inputs", "outputs", "program"):
+        if not isinstance(header.get(field_name), dict):
+            return f"no {field_name}"
+    return None
+
+
+def read_entry(path: Path) -> Entry:
+    """The entry in ``path`` (``name-key.bin``), checked; ValueError or OSError when it is not
+    one this version wrote for that name and key."""
+    name, _, key = path.stem.rpartition("-")
+    data = read_private_file(path)
+    if not data.startswith(MAGIC):
+        raise ValueError("not an entry")
+    end = data.find(b"\n", len(MAGIC), len(MAGIC) + _MAX_HEADER)
+    if end < 0:
+        raise ValueError("no header")
+    header = json.loads(data[len(MAGIC) : end].decode("utf-8"))
+    problem = _header_problem(header, name, key)
+    if problem is not None:
+        raise ValueError(problem)
+    program = data[end + 1 :]
+    if header["program"] != {"bytes": len(program), "sha256": hashlib.sha256(program).hexdigest()}:
+        raise ValueError("the program is not the one the header describes")
+    out_tree = tree_description.rebuild(header["outputs"].get("tree"))
+    exported = export.deserialize(bytearray(program))
+    outputs = _avals(list(exported.out_avals))
+    if header["outputs"].get("leaves") != outputs or out_tree.num_leaves != len(outputs):
+        raise ValueError("the outputs are not the ones the header describes")
+    # The outputs' containers are built once here, so that one that cannot be fails now.
+    jax.tree.unflatten(out_tree, list(exported.out_avals))
+    return Entry(header, exported, out_tree)
+
+
 class ProgramStore:
     """Compile functions of pytrees through the store in ``folder``.
 
@@ -103,10 +193,25 @@ class ProgramStore:
         self.folder = Path(folder)
         self.identity = identity
         self.loaded: list[str] = []  # the names of the programs that were loaded, not traced
+        self._trusted: bool | None = None
+
+    def trusted(self) -> bool:
+        """Whether the folder is usable: created if missing, and writable by this user alone
+        (warned about, once, when it is not)."""
+        if self._trusted is None:
+            try:
+                reason = make_private_folder(self.folder)
+            except OSError:  # an unwritable store costs the next run its tracing, never this one
+                reason = None
+            if reason is not None:
+                warn_untrusted(self.folder, reason, "the program store")
+            self._trusted = reason is None
+        return self._trusted
 
     def _path(self, name: str, leaves: list[Any], in_tree: Any) -> Path:
         device = jax.devices()[0]
         parts = (
+            f"format {_FORMAT}",
             _code_digest(),
             repr(sorted(jax.config.values.items())),
             jax.default_backend(),
@@ -120,13 +225,10 @@ class ProgramStore:
         key = hashlib.sha256("\0".join(parts).encode()).hexdigest()[:32]
         return self.folder / f"{name}-{key}.bin"
 
-    def _load(self, path: Path):
+    def _load(self, path: Path) -> Entry | None:
         try:
-            entry = pickle.loads(path.read_bytes())
-            if entry["format"] != _FORMAT:
-                return None
-            return export.deserialize(bytearray(entry["program"])), entry["outputs"]
-        except Exception:  # absent, unreadable or from another version: traced again
+            return read_entry(path)
+        except Exception:  # absent, unreadable, not ours or from another version: traced again
             return None
 
     def _export(self, fn: Callable, leaves: list[Any], in_tree: Any, path: Path):
@@ -139,28 +241,53 @@ class ProgramStore:
             return out_leaves
 
         exported = export.export(jax.jit(flat))(*leaves)
-        entry = {"format": _FORMAT, "program": bytes(exported.serialize()), "outputs": out_trees[0]}
+        try:
+            self._write(path, exported, leaves, in_tree, out_trees[0])
+        except tree_description.Undescribable:  # kept for this run only
+            pass
+        return exported, out_trees[0]
+
+    def _write(self, path: Path, exported: Any, leaves: list[Any], in_tree: Any, out_tree: Any):
+        program = bytes(exported.serialize())
+        name, _, key = path.stem.rpartition("-")
+        header = {
+            "format": _FORMAT,
+            "name": name,
+            "key": key,
+            "versions": _versions(),
+            "code": _code_digest(),
+            "inputs": {"tree": str(in_tree), "leaves": _avals(leaves)},
+            "outputs": {
+                "tree": tree_description.describe(out_tree),
+                "leaves": _avals(list(exported.out_avals)),
+            },
+            "program": {"bytes": len(program), "sha256": hashlib.sha256(program).hexdigest()},
+        }
+        line = json.dumps(header, separators=(",", ":")).encode("utf-8")
         temporary = None
         try:
-            self.folder.mkdir(parents=True, exist_ok=True)
             handle, temporary = tempfile.mkstemp(dir=self.folder, suffix=".tmp")
+            if hasattr(os, "fchmod"):  # mkstemp makes it 0600 already; said here
+                os.fchmod(handle, FILE_MODE)
             with os.fdopen(handle, "wb") as file:
-                file.write(pickle.dumps(entry))
+                file.write(MAGIC + line + b"\n" + program)
             os.replace(temporary, path)
         except OSError:  # an unwritable store costs the next run its tracing, never this run
             if temporary is not None:
                 Path(temporary).unlink(missing_ok=True)
-        return exported, out_trees[0]
 
     def compile(self, name: str, fn: Callable, *args: Any) -> Callable:
         """``fn(*args)`` compiled for these shapes: a function of arguments with the same
-        structure and shapes as ``args``, returning what ``fn`` returns."""
+        structure and shapes as ``args``, returning what ``fn`` returns. In a folder others
+        can write to, ``fn`` is compiled directly and nothing is read or written."""
+        if not self.trusted():
+            return jax.jit(fn).lower(*args).compile()
         leaves, in_tree = jax.tree.flatten(args)
         path = self._path(name, leaves, in_tree)
         found = self._load(path)
         compiled = None
-        if found is not None:
-            exported, out_tree = found
+        if found is not None and found.fits(leaves, in_tree):
+            exported, out_tree = found.exported, found.out_tree
             try:
                 compiled = jax.jit(exported.call).lower(*leaves).compile()
                 self.loaded.append(name)
