@@ -9,8 +9,8 @@ A description names node types, so ``rebuild`` resolves them under rules that le
 description choose nothing but a container: the type must be a class of a module that is
 already imported (nothing is imported, so no module's code runs), found by its qualified name;
 it must be a tuple, list, dict or None, a named tuple with as many fields as children, or a
-node type already registered with JAX. A structure that cannot be written this way (a type defined inside
-a function, auxiliary data of another kind) raises ``Undescribable``.
+node type already registered with JAX. A structure that cannot be written this way (a type
+defined inside a function, auxiliary data of another kind) raises ``Undescribable``.
 """
 
 from __future__ import annotations
