@@ -3,6 +3,12 @@
     python examples/pettingzoo_simple_spread.py            # register, then random actions
     python examples/pettingzoo_simple_spread.py --train    # clip-HAPPO on it
 
+No script is needed to train on it: ``make_env`` below is a factory that the command line
+calls by name (from the repository's root, where ``examples`` can be imported):
+
+    lvmarl train env=pettingzoo:examples.pettingzoo_simple_spread:make_env:clip_actions=true
+    lvmarl train env=pettingzoo:examples.pettingzoo_simple_spread:make_env:N=3:clip_actions=true
+
 Needs the "pettingzoo" extra: pip install -e '.[pettingzoo]'. See docs/pettingzoo.md.
 """
 
@@ -17,6 +23,14 @@ from lvmarl.envs import make
 from lvmarl.envs.pettingzoo import register_pettingzoo, simple_spread_env
 
 NAME = "mine/spread5"
+
+
+def make_env(N: int = 5):  # noqa: N803 (mpe2's argument name)
+    """mpe2's simple_spread with ``N`` agents, a PettingZoo ParallelEnv: what
+    ``env=pettingzoo:examples.pettingzoo_simple_spread:make_env`` builds (``:N=3`` passes N).
+    Its continuous actions live in [0, 1]; ``:clip_actions=true`` clips the policy's actions
+    to them, as mpe2 would, without mpe2's warning for each one."""
+    return simple_spread_env(N=N)
 
 
 def register() -> None:

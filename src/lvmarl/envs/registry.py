@@ -8,10 +8,16 @@ Users register their own jaxmarl-API environment in a few lines::
     from lvmarl.envs.jaxmarl_adapter import JaxMarlTask
     register("mine/foo", lambda action_space="discrete", episode_length=None:
              JaxMarlTask("mine/foo", FooEnv(), episode_length or 100, discrete=True))
+
+A PettingZoo environment needs no registration: ``pettingzoo:MODULE:FACTORY`` names its
+factory, and the ``lvmarl.envs`` entry points of installed packages add names of their own
+(``user_envs.py``). Registered names come first.
 """
 
 from __future__ import annotations
 
+import functools
+import warnings
 from collections.abc import Callable
 from typing import Any
 
@@ -55,9 +61,41 @@ def register_family(pattern: str, factory: Callable[..., Task]) -> None:
 
 
 def available() -> tuple[str, ...]:
+    """Every name ``make`` knows: the registered ones, the families' patterns and the
+    entry points' names."""
     _register_builtin()
     _register_smax()
-    return tuple(sorted(_REGISTRY)) + tuple(sorted(_FAMILIES))
+    names = tuple(sorted(_REGISTRY)) + tuple(sorted(_FAMILIES))
+    return names + tuple(sorted(_entry_points()))
+
+
+@functools.cache
+def _entry_points() -> dict[str, str]:
+    """The ``lvmarl.envs`` entry points whose names are not taken by a registered task or one
+    of lvmarl's families (those are left out, with a warning), name -> ``module:attribute``;
+    read once per process."""
+    from lvmarl.envs import user_envs
+
+    _register_builtin()
+    points = user_envs.entry_points()
+    # smax/ names are lvmarl's too (registered later: listing them imports jaxmarl's SMAX)
+    for name in [n for n in points if _registered(n) or n.startswith("smax/")]:
+        warnings.warn(
+            f"lvmarl: the entry point {name} = {points.pop(name)} is left out: {name} is "
+            "taken by lvmarl's own tasks",
+            stacklevel=2,
+        )
+    return points
+
+
+def _user_reference(name: str) -> Any:
+    """The ``user_envs.EnvReference`` that ``name`` makes (None: it makes none); a malformed
+    ``pettingzoo:`` name or option is a ValueError."""
+    from lvmarl.envs import user_envs
+
+    if user_envs.is_reference(name):
+        return user_envs.parse(name)
+    return user_envs.entry_point_reference(name, _entry_points())
 
 
 def _registered(name: str) -> bool:
@@ -66,15 +104,25 @@ def _registered(name: str) -> bool:
 
 def _lookup(name: str) -> bool:
     """Whether ``name`` is registered, registering the built-in tasks first (the SMAX maps only
-    when the name is not found without them: listing them imports jaxmarl's SMAX, 0.7 s)."""
+    when the name is neither found without them nor a user's PettingZoo name: listing them
+    imports jaxmarl's SMAX, 0.7 s)."""
     _register_builtin()
-    if not _registered(name):
+    if not _registered(name) and not _is_user_name(name):
         _register_smax()
     return _registered(name)
 
 
+def _is_user_name(name: str) -> bool:
+    """A ``pettingzoo:`` name (checked when it is built) or an entry point's name, with options
+    or not."""
+    from lvmarl.envs import user_envs
+
+    return user_envs.is_reference(name) or name.split(":")[0] in _entry_points()
+
+
 def is_known(name: str) -> bool:
-    return _lookup(name)
+    """Whether ``make`` may build ``name``: a registered name or a user's PettingZoo name."""
+    return _lookup(name) or _is_user_name(name)
 
 
 def is_builtin(name: str) -> bool:
@@ -101,7 +149,15 @@ def make(name: str, **options: Any) -> Task:
         return _REGISTRY[name](**options)
     family = _family(name)
     if family is None:
-        raise ValueError(f"unknown env {name!r}; valid choices: {', '.join(available())}")
+        reference = _user_reference(name)
+        if reference is not None:
+            from lvmarl.envs import user_envs
+
+            return user_envs.make_task(reference, **options)
+        raise ValueError(
+            f"unknown env {name!r}; valid choices: {', '.join(available())}, or a PettingZoo "
+            "ParallelEnv's factory as pettingzoo:MODULE:FACTORY"
+        )
     factory, suffix = family
     return factory(suffix, **options)
 
