@@ -41,6 +41,7 @@ import numpy as np
 
 from lvmarl.envs.base import Observation
 from lvmarl.envs.host import HostStep, HostTask, pad_observation
+from lvmarl.envs.mujoco_frames import MujocoFrames
 
 PAPER_TASKS = (
     "Ant-4x2",
@@ -121,17 +122,13 @@ def _route_mujoco_warnings() -> None:
         mujoco.set_mju_user_warning(_mujoco_warning)
 
 
-def _single_agent_env(
-    task: str, segments: int, episode_length: int, render: dict[str, Any] | None = None
-) -> Any:
-    """The single-agent ``-v5`` environment with ``episode_length`` as its time limit;
-    ``render``: Gymnasium's render options (render_mode, width, height), or None."""
+def _single_agent_env(task: str, segments: int, episode_length: int) -> Any:
+    """The single-agent ``-v5`` environment with ``episode_length`` as its time limit."""
     import gymnasium
 
     _route_mujoco_warnings()
-    render = render or {}
     if task not in MANY_SEGMENT:
-        return gymnasium.make(f"{task}-v5", max_episode_steps=episode_length, **render)
+        return gymnasium.make(f"{task}-v5", max_episode_steps=episode_length)
     _import_mamujoco()
     from gymnasium_robotics.envs.multiagent_mujoco import many_segment_ant, many_segment_swimmer
 
@@ -143,7 +140,7 @@ def _single_agent_env(
     try:
         path = os.path.join(folder, f"{task}_{segments}.xml")
         module.gen_asset(n_segs=segments, asset_path=path)
-        return gymnasium.make(base, xml_file=path, max_episode_steps=episode_length, **render)
+        return gymnasium.make(base, xml_file=path, max_episode_steps=episode_length)
     finally:
         shutil.rmtree(folder, ignore_errors=True)
 
@@ -174,7 +171,12 @@ def _check_cover(name: str, indices: list[tuple[int, ...]], num_actuators: int) 
 
 
 class MaMuJoCoEnv:
-    """One MaMuJoCo environment (a ``HostEnv``); see the module docstring for the modes."""
+    """One MaMuJoCo environment (a ``HostEnv``); see the module docstring for the modes.
+
+    frame_size: (width, height) of ``render()``'s frames, or None for an environment that is
+    never filmed. It changes nothing else: a filmed environment is built, and steps, exactly
+    as the others.
+    """
 
     def __init__(
         self,
@@ -184,13 +186,15 @@ class MaMuJoCoEnv:
         obs_mode: str,
         obsk: int,
         episode_length: int,
-        render: dict[str, Any] | None = None,
+        frame_size: tuple[int, int] | None = None,
     ):
         self.name = f"mamujoco/{task}-{agents}x{per_agent}"
         self.num_agents = agents
         self.local = obs_mode == "local"
         segments = agents * per_agent
-        self._env = _single_agent_env(task, segments, episode_length, render)
+        self._env = _single_agent_env(task, segments, episode_length)
+        self._frame_size = frame_size
+        self._frames: MujocoFrames | None = None
         space = self._env.action_space
         num_actuators = int(space.shape[0])
         self._low = np.asarray(space.low, np.float64)
@@ -288,10 +292,18 @@ class MaMuJoCoEnv:
         )
 
     def render(self) -> np.ndarray:
-        """The current frame [H, W, 3] (an environment built with render options)."""
-        return np.asarray(self._env.render())
+        """The current frame [H, W, 3] through a camera that follows the robot (an environment
+        built with a ``frame_size``)."""
+        if self._frame_size is None:
+            raise ValueError(f"{self.name}: this environment was built without a frame_size")
+        if self._frames is None:
+            base = self._env.unwrapped
+            self._frames = MujocoFrames(base.model, base.data, *self._frame_size)
+        return self._frames.render()
 
     def close(self) -> None:
+        if self._frames is not None:
+            self._frames.close()
         self._env.close()
 
     def _full_observation(self, s: np.ndarray) -> Observation:
@@ -324,8 +336,8 @@ class MaMuJoCoEnv:
         )
 
 
-# The frames of ``lvmarl eval render=true``.
-RENDER_OPTIONS = {"render_mode": "rgb_array", "width": 320, "height": 240}
+# The frames of ``lvmarl eval render=true``: (width, height).
+FRAME_SIZE = (320, 240)
 
 
 def _build_env(
@@ -335,9 +347,9 @@ def _build_env(
     obs_mode: str,
     obsk: int,
     episode_length: int,
-    render: dict[str, Any] | None = None,
+    frame_size: tuple[int, int] | None = None,
 ) -> MaMuJoCoEnv:
-    return MaMuJoCoEnv(task, agents, per_agent, obs_mode, obsk, episode_length, render)
+    return MaMuJoCoEnv(task, agents, per_agent, obs_mode, obsk, episode_length, frame_size)
 
 
 def make_mamujoco(
@@ -400,7 +412,7 @@ def make_mamujoco(
             agent_obs_dims=probe.agent_obs_dims,
             make_env=make_env,
             info=info,
-            make_render_env=functools.partial(make_env, render=RENDER_OPTIONS),
+            make_render_env=functools.partial(make_env, frame_size=FRAME_SIZE),
         )
     finally:
         probe.close()
