@@ -1,5 +1,10 @@
-"""Animations of an episode: MPE frames drawn with matplotlib, written as a GIF (Pillow) or an
-MP4 (matplotlib's ffmpeg writer, when ffmpeg is installed)."""
+"""Animations of an episode: MPE frames drawn with matplotlib, captions on rendered frames,
+written as a GIF (Pillow) or an MP4 (matplotlib's ffmpeg writer, when ffmpeg is installed).
+
+Every frame of a film is written: each carries its step in its caption, so no two consecutive
+frames are identical (Pillow's GIF writer merges identical consecutive frames into one), and
+``write_animation`` checks the count it wrote.
+"""
 
 from __future__ import annotations
 
@@ -9,6 +14,9 @@ from pathlib import Path
 import numpy as np
 
 FORMATS = ("gif", "mp4")
+# A GIF's frame delays are whole hundredths of a second, and browsers show delays under two
+# hundredths as ten: a GIF plays at most 50 frames per second.
+GIF_MAX_FPS = 50
 
 
 class AnimationError(RuntimeError):
@@ -62,8 +70,50 @@ def mpe_frames(
     return frames
 
 
+def caption_frames(frames: Sequence[np.ndarray], rewards: np.ndarray, title: str) -> list:
+    """Copies of RGB frames [H, W, 3] (uint8) with ``title``, the step and the return so far
+    written in their top-left corner; frame t shows the state before step t, after the
+    rewards [T] of the steps before it."""
+    from PIL import Image, ImageDraw
+
+    captioned = []
+    total = 0.0
+    for t, frame in enumerate(frames):
+        if t > 0:
+            total += float(rewards[t - 1])
+        image = Image.fromarray(np.asarray(frame, np.uint8))
+        draw = ImageDraw.Draw(image)
+        text = f"{title}  step {t}  return {total:.2f}"
+        left, top, right, bottom = draw.textbbox((4, 4), text)
+        draw.rectangle((left - 2, top - 2, right + 2, bottom + 2), fill=(255, 255, 255))
+        draw.text((4, 4), text, fill=(0, 0, 0))
+        captioned.append(np.asarray(image))
+    return captioned
+
+
+def check_fps(animation_format: str, fps: int) -> None:
+    """ValueError (a configuration error) for a frame rate the format cannot play."""
+    if animation_format == "gif" and fps > GIF_MAX_FPS:
+        raise ValueError(
+            f"fps={fps}: a GIF plays at most {GIF_MAX_FPS} frames per second; "
+            "lower fps or use format=mp4"
+        )
+
+
+def gif_durations(count: int, fps: int) -> list[int]:
+    """Delays in milliseconds of ``count`` GIF frames at ``fps``: whole hundredths of a second
+    chosen so that frame t starts at t / fps seconds rounded to a hundredth (20 fps: 50 ms
+    each; 30 fps: 30, 40, 30, 30, 40, ... ms)."""
+    starts = [round(100 * t / fps) for t in range(count + 1)]
+    return [10 * (b - a) for a, b in zip(starts[:-1], starts[1:], strict=True)]
+
+
 def write_animation(frames: Sequence[np.ndarray], path: Path, fps: int) -> Path:
-    """Write RGB frames [H, W, 3] (uint8) to ``path`` (.gif or .mp4)."""
+    """Write RGB frames [H, W, 3] (uint8) to ``path`` (.gif or .mp4), every frame, at ``fps``.
+
+    A GIF whose encoder merged identical consecutive frames (uncaptioned frames that repeat)
+    is removed and an ``AnimationError`` raised: a film never drops frames silently.
+    """
     if not frames:
         raise AnimationError("no frames to write")
     suffix = path.suffix.lstrip(".")
@@ -71,14 +121,23 @@ def write_animation(frames: Sequence[np.ndarray], path: Path, fps: int) -> Path:
     if suffix == "gif":
         from PIL import Image
 
+        check_fps("gif", fps)
         images = [Image.fromarray(np.asarray(f, np.uint8)) for f in frames]
         images[0].save(
             path,
             save_all=True,
             append_images=images[1:],
-            duration=max(1, round(1000 / fps)),
+            duration=gif_durations(len(images), fps),
             loop=0,
         )
+        with Image.open(path) as written:
+            count = written.n_frames
+        if count != len(images):
+            path.unlink()
+            raise AnimationError(
+                f"the GIF encoder merged {len(images) - count} identical consecutive frame(s) "
+                f"of {len(images)}; caption the frames (caption_frames) or use format=mp4"
+            )
         return path
     if suffix == "mp4":
         from matplotlib import animation
