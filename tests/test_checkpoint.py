@@ -392,16 +392,43 @@ def test_eval_reproduces_the_final_eval_return_and_renders(full_run, tmp_path, c
     assert gif.suffix == ".gif" and gif.parent == tmp_path
     with Image.open(gif) as image:
         assert image.n_frames == 25
-    # deterministic actions from the first evaluation episode's start: its return
-    assert result["animation"]["episode_return"] == pytest.approx(
-        result["seeds"][0]["returns"][0], rel=1e-5
-    )
+    # the first evaluated episode itself, replayed with its positions recorded: its return
+    assert result["animation"]["episode"] == 0
+    assert result["animation"]["episode_return"] == result["seeds"][0]["returns"][0]
     # an older checkpoint with its own key reproduces the evaluation at iteration 4
     code = cli.main(["eval", str(full), "checkpoint=4", f"out={tmp_path}"])
     assert code == 0
     result = json.loads((tmp_path / "checkpoint_4_deterministic_4ep_key4.json").read_text())
     at_4 = next(h for h in summary["eval_history"] if h["iteration"] == 4)
     assert [s["mean_return"] for s in result["seeds"]] == at_4["eval_return"]
+
+
+def test_episode_j_ignores_episodes_and_any_evaluated_mpe_episode_is_filmed(full_run, tmp_path):
+    full, _ = full_run
+    results = {}
+    film = ["render=true", "render_seed=4", "render_episode=5", "render_steps=20"]
+    for episodes, extra in ((None, []), (1, []), (6, film)):
+        out = tmp_path / str(episodes)
+        count = [] if episodes is None else [f"episodes={episodes}"]
+        assert cli.main(["eval", str(full), f"out={out}", *count, *extra]) == 0
+        (written,) = out.glob("*.json")
+        results[episodes] = json.loads(written.read_text())
+    for s in range(2):
+        returns = results[None]["seeds"][s]["returns"]  # the run's own 4 episodes
+        assert results[1]["seeds"][s]["returns"] == returns[:1]
+        assert results[6]["seeds"][s]["returns"][:4] == returns
+    # episode 5 of seed 4 (the second seed), in the second block of 4
+    animation = results[6]["animation"]
+    assert (animation["seed"], animation["episode"], animation["frames"]) == (4, 5, 20)
+    assert animation["episode_return"] == results[6]["seeds"][1]["returns"][5]
+    with Image.open(animation["file"]) as image:
+        assert image.n_frames == 20
+        for t in range(20):
+            image.seek(t)
+            frame = np.asarray(image.convert("RGB")).astype(int)
+            # the three agents (115, 243, 115), drawn on top, are in every frame
+            agent = np.abs(frame - [115, 243, 115]).max(axis=-1) <= 8
+            assert agent.sum() >= 3 * 300
 
 
 def test_checkpoint_error_is_a_one_line_config_error():

@@ -210,8 +210,9 @@ def _eval(argv: Sequence[str]) -> int:
     if "animation" in result:
         animation = result["animation"]
         print(
-            f"animation: {animation['file']} (seed {animation['seed']}, {animation['frames']} "
-            f"frames, episode return {animation['episode_return']:.2f})"
+            f"animation: {animation['file']} (seed {animation['seed']}, episode "
+            f"{animation['episode']}, {animation['frames']} frames at {animation['fps']} fps, "
+            f"episode return {animation['episode_return']:.2f})"
         )
     return 0
 

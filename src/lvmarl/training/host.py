@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import jax
@@ -19,7 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from lvmarl.envs.base import Observation, Outcome
-from lvmarl.envs.host import HostTask
+from lvmarl.envs.host import HostEnv, HostTask
 from lvmarl.envs.vector import HostVector
 from lvmarl.training.rollout import Transition
 
@@ -152,11 +153,60 @@ class HostRollout:
         self.vector.close()
 
 
+@dataclass(frozen=True)
+class Film:
+    """The evaluation episode to film: episode ``episode`` of the seed at position
+    ``seed_index``, played in ``env`` (one of the task's render environments, whose ``render()``
+    returns an RGB frame [H, W, 3]), at most ``steps`` frames (None: the whole episode)."""
+
+    seed_index: int
+    episode: int
+    env: HostEnv
+    steps: int | None = None
+
+
+@dataclass(frozen=True)
+class Filmed:
+    """A filmed episode: one frame per step [H, W, 3], taken before the step's action (at most
+    ``Film.steps``), the reward of every step of the episode [T] and its team return (summed
+    in float64 as the evaluation sums it)."""
+
+    frames: list[np.ndarray]
+    rewards: np.ndarray
+    episode_return: float
+
+
+class _Recording:
+    """What an evaluation block records of its filmed episode."""
+
+    def __init__(self) -> None:
+        self.frames: list[np.ndarray] = []
+        self.rewards: list[np.floating] = []
+
+
+def block_key(key: jax.Array, block: int) -> jax.Array:
+    """The key of block ``block`` of an evaluation whose key is ``key``: block 0 uses ``key``
+    itself (a run's own evaluation is one block), block b > 0 folds b into it."""
+    return key if block == 0 else jax.random.fold_in(key, block)
+
+
 class HostEvaluator:
-    """Evaluation on host environments: ``episodes`` fresh episodes per seed, each in its own
-    environment, the team return summed over the episode; the policies' modes
-    (``deterministic``) or actions sampled with keys drawn from ``key`` and the evaluation
-    number."""
+    """Evaluation on host environments: fresh episodes per seed, each in its own environment,
+    the team return summed over the episode; the policies' modes (``deterministic``) or
+    actions sampled with keys drawn from ``key`` and the evaluation number.
+
+    The episodes are played in blocks of ``episodes`` (a run's ``eval_episodes``) per seed, the
+    blocks of every seed stepped together by one policy call on observations [S, episodes]:
+    episode j is played in block j // episodes at position j % episodes, reset with
+    ``eval_seed(seed, evaluation, j)``. The compiled policy's rounding depends on the shape of
+    its batch (1e-9 in an action, which MuJoCo's dynamics grow into a different return), so
+    this fixed layout makes episode j's return the same however many episodes are asked for,
+    and the first block is the run's own evaluation. Fewer episodes than a block still play
+    the whole block.
+
+    film: an episode to film (``film_episode``); its environment takes that episode's place in
+    the block, so the film is of the evaluated episode itself (it needs ``workers=0``).
+    """
 
     def __init__(
         self,
@@ -167,13 +217,22 @@ class HostEvaluator:
         workers: int,
         deterministic: bool = True,
         key: jax.Array | None = None,
+        film: Film | None = None,
     ):
         self.seed_ids = list(seeds)
         self.episodes = episodes
         self.task = task
         self.deterministic = deterministic
         self.key = jax.random.PRNGKey(0) if key is None else key
-        self.vector = HostVector([task.make_env] * (len(seeds) * episodes), workers)
+        self.film = film
+        factories = [task.make_env] * (len(seeds) * episodes)
+        if film is not None:
+            if workers != 0:
+                raise ValueError("a filmed evaluation steps its environments here: workers=0")
+            if not 0 <= film.seed_index < len(seeds) or film.episode < 0:
+                raise ValueError(f"no episode {film.episode} of seed index {film.seed_index}")
+            factories[self._film_slot()] = lambda: film.env
+        self.vector = HostVector(factories, workers)
 
         def policy(actor_params, observation, keys):
             keys, act_keys = jnp.moveaxis(jax.vmap(jax.random.split)(keys), 1, 0)
@@ -182,18 +241,72 @@ class HostEvaluator:
 
         self._act = jax.jit(policy)
 
-    def episode_returns(self, actor_params: Any, evaluation: int) -> np.ndarray:
-        """Team returns [S, episodes] of evaluation number ``evaluation``."""
+    def _film_slot(self) -> int:
+        assert self.film is not None
+        return self.film.seed_index * self.episodes + self.film.episode % self.episodes
+
+    def episode_returns(
+        self, actor_params: Any, evaluation: int, episodes: int | None = None
+    ) -> np.ndarray:
+        """Team returns [S, episodes] of evaluation number ``evaluation`` (``episodes``: the
+        block size by default)."""
+        return self._play(actor_params, evaluation, episodes, None)
+
+    def film_episode(
+        self, actor_params: Any, evaluation: int, episodes: int | None = None
+    ) -> tuple[np.ndarray, Filmed]:
+        """``episode_returns`` and the film of the ``Film`` episode (one of these episodes)."""
+        film = self.film
+        if film is None or film.episode >= (episodes or self.episodes):
+            raise ValueError("film_episode needs a Film of one of the episodes evaluated")
+        recording = _Recording()
+        returns = self._play(actor_params, evaluation, episodes, recording)
+        total = 0.0
+        for reward in recording.rewards:  # the evaluation's own float64 sum, in its order
+            total += float(reward)
+        rewards = np.asarray(recording.rewards, np.float32)
+        return returns, Filmed(recording.frames, rewards, total)
+
+    def _play(
+        self, actor_params: Any, evaluation: int, episodes: int | None, recording: _Recording | None
+    ) -> np.ndarray:
         s, k = len(self.seed_ids), self.episodes
-        seeds = [eval_seed(seed, evaluation, j) for seed in self.seed_ids for j in range(k)]
-        keys = jax.random.split(jax.random.fold_in(self.key, evaluation), s)
+        episodes = episodes or k
+        key = jax.random.fold_in(self.key, evaluation)
+        blocks = []
+        for block in range(-(-episodes // k)):
+            seeds = [
+                eval_seed(seed, evaluation, block * k + j)
+                for seed in self.seed_ids
+                for j in range(k)
+            ]
+            filmed = recording is not None and self.film.episode // k == block
+            keys = jax.random.split(block_key(key, block), s)
+            blocks.append(
+                self._play_block(actor_params, seeds, keys, recording if filmed else None)
+            )
+        return np.concatenate(blocks, axis=1)[:, :episodes]
+
+    def _play_block(
+        self, actor_params: Any, seeds: list[int], keys: jax.Array, recording: _Recording | None
+    ) -> np.ndarray:
+        """One block: team returns [S, block] of the episodes reset with ``seeds``."""
+        s, k = len(self.seed_ids), self.episodes
+        slot = None if recording is None else self._film_slot()
+        limit = self.task.episode_length
+        if recording is not None and self.film.steps is not None:
+            limit = self.film.steps
         observation = self.vector.reset(seeds)
         total = np.zeros((s * k,), np.float64)
         running = np.ones((s * k,), bool)
-        for _ in range(self.task.episode_length):
+        for t in range(self.task.episode_length):
+            if slot is not None and running[slot] and t < limit:
+                recording.frames.append(np.asarray(self.film.env.render()))
             actions, keys = self._act(actor_params, _split_seeds(observation, s), keys)
             actions = np.asarray(actions)
             result = self.vector.step(actions.reshape((s * k,) + actions.shape[2:]))
+            if slot is not None and running[slot]:
+                recording.rewards.append(result.reward[slot])
             total += np.where(running, result.reward, 0.0)
             running &= ~(result.terminated | result.truncated)
             if not running.any():

@@ -43,6 +43,16 @@ class Evaluation(NamedTuple):
     outcome: Outcome
 
 
+class Recording(NamedTuple):
+    """What ``evaluate_episodes(record=...)`` records at every step t of its episodes:
+    ``record(env_state)`` of the states before step t (leaves [T, K, ...]), the team reward of
+    step t [T, K] and whether the episode was still running at step t [T, K] (1 or 0)."""
+
+    states: Any
+    reward: jax.Array
+    running: jax.Array
+
+
 def step_outcome(result: StepResult) -> Outcome:
     """The step's outcome, zeros for a task that reports none."""
     if result.outcome is None:
@@ -286,7 +296,8 @@ def evaluate_episodes(
     deterministic: bool = True,
     apply_step: Any = None,
     hidden_size: int = 0,
-) -> Evaluation:
+    record: Any = None,
+) -> Evaluation | tuple[Evaluation, Recording]:
     """``episodes`` fresh episodes, one per environment, of the policies' modes
     (``deterministic``) or of actions sampled with ``key``: their team returns and outcomes (an
     episode cut by the evaluation's end, which the task's time limit prevents, keeps a zero
@@ -294,6 +305,9 @@ def evaluate_episodes(
 
     Recurrent policies: ``apply_step`` as in ``act_recurrent``, with hidden states of
     ``hidden_size`` starting from zero in every episode.
+
+    record: a function of the environment states [episodes, ...]; with it the result is
+    ``(Evaluation, Recording)``, the episodes step by step (to film them).
     """
     key_reset, key_run = jax.random.split(key)
     env_state, observation = jax.vmap(task.reset)(jax.random.split(key_reset, episodes))
@@ -318,8 +332,9 @@ def evaluate_episodes(
         outcome = jax.tree.map(
             lambda kept, new: jnp.where(ending > 0, new, kept), outcome, step_outcome(result)
         )
+        recorded = None if record is None else Recording(record(env_state), result.reward, running)
         running = running - ending
-        return (env_state, result.observation, total, outcome, running, memory), None
+        return (env_state, result.observation, total, outcome, running, memory), recorded
 
     zeros = jnp.zeros((episodes,), jnp.float32)
     memory = None
@@ -327,7 +342,8 @@ def evaluate_episodes(
         num_agents = observation.obs.shape[1]
         memory = (jnp.zeros((episodes, num_agents, hidden_size), jnp.float32), jnp.ones_like(zeros))
     init = (env_state, observation, zeros, no_outcome((episodes,)), jnp.ones_like(zeros), memory)
-    (_, _, total, outcome, _, _), _ = jax.lax.scan(
+    (_, _, total, outcome, _, _), recording = jax.lax.scan(
         one_step, init, jax.random.split(key_run, task.episode_length)
     )
-    return Evaluation(returns=total, outcome=outcome)
+    evaluation = Evaluation(returns=total, outcome=outcome)
+    return evaluation if record is None else (evaluation, recording)
