@@ -133,6 +133,14 @@ def _robot_pixels(model, render) -> float:
     return float(np.any(shown != hidden, axis=-1).mean())
 
 
+def _quiet_mujoco() -> None:
+    """MuJoCo's compiler warnings as Python warnings, as the tasks route them (instead of a
+    MUJOCO_LOG.TXT file in the working folder)."""
+    from lvmarl.envs.mamujoco import _route_mujoco_warnings
+
+    _route_mujoco_warnings()
+
+
 def _move_robot(model, data, metres: float) -> None:
     """Carry the robot ``metres`` along x (its root joint's first coordinate)."""
     import mujoco
@@ -170,6 +178,7 @@ def test_gymnasiums_default_camera_loses_the_robot():
     """The check above can fail: Gymnasium's own default view stays where the robot started."""
     import gymnasium
 
+    _quiet_mujoco()
     env = gymnasium.make("HalfCheetah-v5", render_mode="rgb_array", width=320, height=240)
     try:
         env.reset(seed=0)
@@ -189,6 +198,7 @@ def test_a_model_without_a_track_camera_is_followed_by_its_root_body():
 
     assets = Path(gymnasium.__file__).parent / "envs" / "mujoco" / "assets"
     xml = (assets / "half_cheetah.xml").read_text()
+    _quiet_mujoco()
     model = mujoco.MjModel.from_xml_string(re.sub(r"<camera [^>]*/>", "", xml))
     assert model.ncam == 0
     data = mujoco.MjData(model)
