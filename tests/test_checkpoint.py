@@ -431,5 +431,18 @@ def test_episode_j_ignores_episodes_and_any_evaluated_mpe_episode_is_filmed(full
             assert agent.sum() >= 3 * 300
 
 
+def test_a_run_folder_named_like_an_assignment_is_evaluated(full_run, tmp_path, capsys):
+    """A sweep names its run folders key=value (algo=mappo)."""
+    full, summary = full_run
+    (tmp_path / "algo=mappo").symlink_to(full, target_is_directory=True)
+    code = cli.main(["eval", str(tmp_path / "algo=mappo"), f"out={tmp_path / 'out'}"])
+    assert code == 0, capsys.readouterr().err
+    (written,) = (tmp_path / "out").glob("*.json")
+    result = json.loads(written.read_text())
+    assert [s["mean_return"] for s in result["seeds"]] == summary["final_eval_return"]
+    assert cli.main(["eval", "episodes=3"]) == 2
+    assert "eval needs a run folder" in capsys.readouterr().err
+
+
 def test_checkpoint_error_is_a_one_line_config_error():
     assert issubclass(CheckpointError, ValueError)

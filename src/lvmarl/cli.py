@@ -21,6 +21,7 @@ from __future__ import annotations
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
+from pathlib import Path
 
 from lvmarl.config import ConfigError, build, describe, field, load_yaml, parse_assignments
 
@@ -182,7 +183,8 @@ def _report(summary: dict, out) -> int:
 def _eval(argv: Sequence[str]) -> int:
     from lvmarl.training.evaluate import EvalConfig, EvalError, run_eval
 
-    if not argv or "=" in argv[0]:
+    # a sweep's run folders are named key=value: a first argument that exists is the folder
+    if not argv or ("=" in argv[0] and not Path(argv[0]).exists()):
         return _error("eval needs a run folder: lvmarl eval RUN_DIR [key=value ...]")
     try:
         options = build(EvalConfig, parse_assignments(argv[1:]))
