@@ -170,6 +170,38 @@ def _check_cover(name: str, indices: list[tuple[int, ...]], num_actuators: int) 
         )
 
 
+# Arrays of mjData that a step computes and an environment may read before the next step
+# (Ant's reward reads the torso's xpos, Humanoid's the bodies' xipos, both from before the
+# step); their sizes are fixed by the model. A step recomputes them all, so with the
+# integration state they make a restored environment step exactly as the saved one.
+DERIVED_FIELDS = (
+    "xpos", "xquat", "xmat", "xipos", "ximat", "xanchor", "xaxis",
+    "geom_xpos", "geom_xmat", "site_xpos", "site_xmat", "cam_xpos", "cam_xmat",
+    "light_xpos", "light_xdir", "subtree_com", "cinert", "cdof", "cvel", "cdof_dot",
+    "subtree_linvel", "subtree_angmom", "cacc", "cfrc_int", "cfrc_ext",
+    "qfrc_actuator", "qfrc_bias", "qfrc_passive", "qfrc_constraint",
+    "actuator_length", "actuator_velocity", "actuator_force", "qacc", "sensordata", "energy",
+)  # fmt: skip
+
+
+def _integration_state() -> Any:
+    """MuJoCo's integration state: with it, a step computes what it computed before the state
+    was saved (time, qpos, qvel, act, the solver's warm start, controls, applied forces, mocap
+    and equality states)."""
+    import mujoco
+
+    return mujoco.mjtState.mjSTATE_INTEGRATION
+
+
+def _time_limit(env: Any) -> Any:
+    """The ``TimeLimit`` wrapper of a ``gymnasium.make`` environment (it counts the steps)."""
+    import gymnasium
+
+    while not isinstance(env, gymnasium.wrappers.TimeLimit):
+        env = env.env
+    return env
+
+
 class MaMuJoCoEnv:
     """One MaMuJoCo environment (a ``HostEnv``); see the module docstring for the modes.
 
@@ -290,6 +322,36 @@ class MaMuJoCoEnv:
             terminated=terminated,
             truncated=bool(truncated) and not terminated,
         )
+
+    def get_state(self) -> dict[str, Any]:
+        """Everything the next steps depend on (``set_state`` puts it back; ``envs/snapshot.py``
+        saves it): MuJoCo's integration state (time, qpos, qvel, act, warm start, controls,
+        applied forces...), the derived arrays listed in ``DERIVED_FIELDS``, the random
+        generator's state and the time limit's step count."""
+        import mujoco
+
+        env, spec = self._env.unwrapped, _integration_state()
+        physics = np.empty(mujoco.mj_stateSize(env.model, spec), np.float64)
+        mujoco.mj_getState(env.model, env.data, physics, spec)
+        return {
+            "physics": physics,
+            "derived": {name: getattr(env.data, name).copy() for name in DERIVED_FIELDS},
+            "np_random": env.np_random.bit_generator.state,
+            "elapsed_steps": _time_limit(self._env)._elapsed_steps,
+        }
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Continue from ``get_state``'s ``state`` (of an environment of the same task)."""
+        import mujoco
+
+        env = self._env.unwrapped
+        mujoco.mj_setState(env.model, env.data, state["physics"], _integration_state())
+        # no mj_forward: it would compute the derived arrays at the restored positions, while
+        # after a step they hold the values of the step's last substep
+        for name, value in state["derived"].items():
+            getattr(env.data, name)[...] = value
+        env.np_random.bit_generator.state = state["np_random"]
+        _time_limit(self._env)._elapsed_steps = state["elapsed_steps"]
 
     def render(self) -> np.ndarray:
         """The current frame [H, W, 3] through a camera that follows the robot (an environment

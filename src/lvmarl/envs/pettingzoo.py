@@ -228,6 +228,17 @@ class ParallelEnvAdapter:
         observation = self._observe(observations, infos or {}, active)
         return HostStep(observation, reward, bool(terminated), bool(truncated))
 
+    def get_state(self) -> dict[str, Any]:
+        """The environment itself and the adapter's counters (``envs/snapshot.py`` saves them;
+        ``set_state`` puts them back)."""
+        return {"env": self.env, "steps": self._steps, "done": self._done}
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Continue with the environment ``get_state`` saved (this one is closed)."""
+        self.env.close()
+        self.env = state["env"]
+        self._steps, self._done = state["steps"], state["done"]
+
     def close(self) -> None:
         self.env.close()
 

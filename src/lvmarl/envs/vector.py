@@ -6,6 +6,11 @@ the layout of ``base.StepResult``: the next observation (a fresh one where an ep
 the true final observation, the team reward, terminated, truncated and the return of the episode
 that ended. With ``workers > 0`` the environments are split into that many contiguous blocks,
 each stepped in its own process (MuJoCo releases no GIL, so threads would not help).
+
+``save_state`` and ``load_state`` take and put back every environment's complete state
+(``envs/snapshot.py``) and the returns of the episodes under way, from the worker processes
+where there are some: a checkpoint holds them, so a resumed run steps on exactly as the
+uninterrupted one.
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ import numpy as np
 
 from lvmarl.envs.base import Observation, StepResult
 from lvmarl.envs.host import HostEnv
+from lvmarl.envs.snapshot import EnvStateError, load_env, save_env
 
 
 def _stack_observations(observations: Sequence[Observation]) -> Observation:
@@ -69,6 +75,16 @@ class _Block:
             episode_return,
         )
 
+    def save(self) -> tuple[list[bytes], np.ndarray]:
+        """Every environment's state and the returns of the episodes under way [E] (float64);
+        raises ``EnvStateError``."""
+        return [save_env(env) for env in self.envs], self.returns.copy()
+
+    def load(self, states: Sequence[bytes], returns: np.ndarray) -> None:
+        """Continue from ``save``'s states and returns."""
+        self.envs = [load_env(env, data) for env, data in zip(self.envs, states, strict=True)]
+        self.returns[:] = returns
+
     def close(self) -> None:
         for env in self.envs:
             env.close()
@@ -87,6 +103,13 @@ def _worker(connection: Any, factories: Sequence[Callable[[], HostEnv]]) -> None
                 connection.send(block.step(payload))
             elif command == "reset":
                 connection.send(block.reset(payload))
+            elif command == "save":
+                try:
+                    connection.send(block.save())
+                except EnvStateError as error:  # the main process reports it
+                    connection.send(error)
+            elif command == "load":
+                connection.send(block.load(*payload))
             elif command == "close":
                 block.close()
                 connection.send(None)
@@ -148,6 +171,34 @@ class HostVector:
             truncated=np.concatenate(truncated),
             episode_return=np.concatenate(episode_return),
         )
+
+    def save_state(self) -> tuple[list[bytes], np.ndarray]:
+        """Every environment's complete state (bytes, ``envs/snapshot.py``) and the returns of
+        the episodes under way [E] (float64); raises ``EnvStateError`` (one line) if an
+        environment cannot be saved."""
+        if not self._connections:
+            return self._blocks[0].save()
+        for connection in self._connections:
+            connection.send(("save", None))
+        parts = [c.recv() for c in self._connections]
+        for part in parts:
+            if isinstance(part, EnvStateError):
+                raise part
+        states = [state for part in parts for state in part[0]]
+        return states, np.concatenate([part[1] for part in parts])
+
+    def load_state(self, states: Sequence[bytes], returns: np.ndarray) -> None:
+        """Continue from ``save_state``'s states and returns (of environments of the same
+        task, in the same order)."""
+        if len(states) != self.num_envs:
+            raise ValueError(f"{len(states)} environment states for {self.num_envs} environments")
+        if not self._connections:
+            self._blocks[0].load(states, returns)
+            return
+        for connection, (a, b) in zip(self._connections, self._bounds, strict=True):
+            connection.send(("load", (list(states[a:b]), returns[a:b])))
+        for connection in self._connections:
+            connection.recv()
 
     def close(self) -> None:
         if not self._connections:
