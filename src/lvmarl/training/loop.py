@@ -23,7 +23,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -492,6 +492,7 @@ def train(
     resume: Resume | None = None,
     *,
     store_programs: bool = False,
+    on_evaluation: Callable[[dict[str, Any]], str | None] | None = None,
 ) -> dict[str, Any]:
     """Train ``config.seeds`` seeds and write ``config.yaml``, ``metrics.csv``,
     ``summary.json`` and ``checkpoints/``; with ``resume`` (``prepare_resume``), continue the
@@ -500,8 +501,14 @@ def train(
     as on the command line (``make_config``).
 
     Returns the summary; its ``status`` is "finished", "interrupted" (SIGINT or SIGTERM; the
-    signal is in ``signal``) or "stopped" (every seed stopped on non-finite numbers). The
-    folder is created only after the task and algorithm are built.
+    signal is in ``signal``), "stopped" (every seed stopped on non-finite numbers) or "pruned"
+    (``on_evaluation`` stopped it; the reason is in ``pruned``). The folder is created only
+    after the task and algorithm are built.
+
+    ``on_evaluation`` is called with each evaluation after training starts (the
+    ``eval_history`` entry: iteration, env_steps, a value per seed of eval_return and of any
+    other evaluation column); a string it returns stops the run after that chunk (its
+    checkpoint written) as "pruned", for that reason (``lvmarl tune``'s pruning).
 
     ``store_programs`` keeps the traced programs of a built-in task between runs
     (training/program_store.py; ``lvmarl train`` does): a second run of the same configuration
@@ -541,7 +548,15 @@ def train(
         compile_seconds = time.perf_counter() - compile_start
         try:
             return _train_loop(
-                config, out, backend, seeds, chunk_sizes, compile_seconds, resume, interrupts
+                config,
+                out,
+                backend,
+                seeds,
+                chunk_sizes,
+                compile_seconds,
+                resume,
+                interrupts,
+                on_evaluation,
             )
         finally:
             backend.close()
@@ -573,6 +588,7 @@ def _train_loop(
     compile_seconds: float,
     resume: Resume | None,
     interrupts: _Interrupts,
+    on_evaluation: Callable[[dict[str, Any]], str | None] | None = None,
 ) -> dict[str, Any]:
     batch = config.batch_size
     checkpoints = Checkpoints(out, keep=config.keep_checkpoints)
@@ -658,10 +674,13 @@ def _train_loop(
             backend.seconds,
             resume,
         )
+        if status == "pruned":
+            summary["pruned"] = pruned
         write_json(out / "summary.json", summary)
         return summary
 
     stopped = book.stopped_mask(len(seeds))
+    pruned: str | None = None
     next_eval = _next_multiple(book.iteration, config.eval_interval)
     next_checkpoint = _next_multiple(book.iteration, config.checkpoint_interval)
     try:
@@ -701,6 +720,10 @@ def _train_loop(
                     }
                 )
                 next_eval = _next_multiple(iteration, config.eval_interval)
+                if on_evaluation is not None and iteration < config.iterations:
+                    pruned = on_evaluation(book.eval_history[-1])
+                    if pruned is not None:
+                        progress.write(f"lvmarl: {pruned}")
             rows = []
             for s_index, seed in enumerate(seeds):
                 if stopped[s_index]:
@@ -732,10 +755,11 @@ def _train_loop(
                 or iteration == config.iterations
                 or interrupts.signal is not None
                 or stopped.all()
+                or pruned is not None
             ):
                 save()
                 next_checkpoint = _next_multiple(iteration, config.checkpoint_interval)
-            if stopped.all():
+            if stopped.all() or pruned is not None:
                 break
         if interrupts.signal is not None:
             save()  # (stopped during compilation, or at a chunk already saved: no new one)
@@ -749,6 +773,8 @@ def _train_loop(
         status = "stopped"
     elif book.iteration == config.iterations:
         status = "finished"
+    elif pruned is not None:
+        status = "pruned"
     else:
         status = "interrupted"
     return write_summary(status)
@@ -766,8 +792,8 @@ def _summary(
     timing: dict[str, float],
     resume: Resume | None,
 ) -> dict[str, Any]:
-    """summary.json: "running" (written with every checkpoint), "finished", "interrupted" or
-    "stopped"."""
+    """summary.json: "running" (written with every checkpoint), "finished", "interrupted",
+    "stopped" or "pruned"."""
     batch = config.batch_size
     segments = [*book.segments, segment]
     stopped = {e["index"]: e for e in book.stopped}
