@@ -206,3 +206,9 @@ def describe(cls: type) -> list[tuple[str, str, str]]:
     for f in dataclasses.fields(cls):
         rows.append((f.name, repr(f.default), f.metadata.get("help", "")))
     return rows
+
+
+def coerce(cls: type, key: str, raw: Any) -> Any:
+    """``raw`` (a string as on the command line, or a YAML value) as the field ``key`` of
+    ``cls`` holds it, unchecked: ``coerce(TrainConfig, "lr_decay", "on")`` -> ``True``."""
+    return _coerce(key, raw, _field_types(cls)[key])

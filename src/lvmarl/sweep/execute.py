@@ -55,14 +55,20 @@ def _open_log(log: Path, args: list[str], attempt: int) -> tuple[Any, int]:
     return file, file.tell()
 
 
-def attempt(args: list[str], log: str, attempt_number: int) -> tuple[int, str | None]:
-    """Run ``lvmarl <args>`` with this process's Python, its output appended to ``log``; the
-    exit code and the last error line. SIGINT or a cancellation (KeyboardInterrupt) is passed
-    on to the run, which then checkpoints and exits. The body of a Ray task."""
+def attempt(
+    args: list[str], log: str, attempt_number: int, env: dict[str, str] | None = None
+) -> tuple[int, str | None]:
+    """Run ``lvmarl <args>`` with this process's Python, its output appended to ``log`` and
+    ``env`` added to its environment; the exit code and the last error line. SIGINT or a
+    cancellation (KeyboardInterrupt) is passed on to the run, which then checkpoints and
+    exits. The body of a Ray task."""
     file, start = _open_log(Path(log), args, attempt_number)
     with file:
         process = subprocess.Popen(
-            [sys.executable, "-m", "lvmarl.cli", *args], stdout=file, stderr=subprocess.STDOUT
+            [sys.executable, "-m", "lvmarl.cli", *args],
+            stdout=file,
+            stderr=subprocess.STDOUT,
+            env=None if env is None else {**os.environ, **env},
         )
         try:
             code = process.wait()
@@ -91,13 +97,17 @@ class LocalBackend:
         self._running: dict[str, tuple[subprocess.Popen, Any, int, Path]] = {}
         self._env = dict(os.environ, PYTHONPATH=python_path())
 
-    def start(self, run: Run, args: list[str], log: Path) -> None:
+    def start(
+        self, run: Run, args: list[str], log: Path, env: dict[str, str] | None = None
+    ) -> None:
+        """Start an attempt at ``run`` (its ``name`` and ``attempts`` are read), ``env`` added
+        to its environment."""
         file, start = _open_log(log, args, run.attempts)
         process = subprocess.Popen(
             [sys.executable, "-m", "lvmarl.cli", *args],
             stdout=file,
             stderr=subprocess.STDOUT,
-            env=self._env,
+            env={**self._env, **(env or {})},
             start_new_session=True,
         )
         self._running[run.name] = (process, file, start, log)
@@ -159,8 +169,10 @@ class RayBackend:
         self._task = ray.remote(num_cpus=cpus, num_gpus=gpus, max_retries=0)(attempt)
         self._running: dict[Any, str] = {}
 
-    def start(self, run: Run, args: list[str], log: Path) -> None:
-        self._running[self._task.remote(args, str(log), run.attempts)] = run.name
+    def start(
+        self, run: Run, args: list[str], log: Path, env: dict[str, str] | None = None
+    ) -> None:
+        self._running[self._task.remote(args, str(log), run.attempts, env)] = run.name
 
     def finished(self, timeout: float) -> list[tuple[str, int | None, str | None]]:
         if not self._running:
@@ -254,14 +266,14 @@ def write_reproduction(sweep: Sweep) -> None:
 # -- the loop ------------------------------------------------------------------------------------
 
 
-class _Signals:
+class Signals:
     """While active, SIGINT and SIGTERM are recorded (in ``received``) instead of stopping."""
 
     def __init__(self) -> None:
         self.received: list[int] = []
         self._previous: dict[int, Any] = {}
 
-    def __enter__(self) -> _Signals:
+    def __enter__(self) -> Signals:
         if threading.current_thread() is threading.main_thread():
             for signum in (signal.SIGINT, signal.SIGTERM):
                 self._previous[signum] = signal.signal(signum, self._handle)
@@ -307,7 +319,7 @@ def run_sweep(
     forwarded = 0
     write_index(sweep, RUNNING)
     try:
-        with _Signals() as signals:
+        with Signals() as signals:
             while queue or active:
                 while queue and len(active) < options.workers and not signals.received:
                     run = queue.pop(0)
