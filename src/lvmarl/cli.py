@@ -4,9 +4,11 @@ Commands: ``train`` (the default job: clip-HAPPO on MPE simple_spread; ``resume=
 continues a run), ``eval RUN_DIR`` (a saved policy's returns, and an animation),
 ``sweep key=v1,v2 ... out=DIR`` (a grid of training runs, each in a subprocess; run again, it
 skips the finished runs, resumes the interrupted ones and retries the failed ones),
-``theory prop1``, ``theory converge``, ``plot SOURCE`` and ``report SOURCE`` (learning curves,
-tables and an HTML report of the runs under a folder), ``experiment NAME`` (one of the paper's
-figures: its sweep at a budget, then its report; ``experiment list`` shows the table),
+``tune key=...`` (a hyperparameter search with Optuna, each trial a training run; run
+again, the study goes on), ``theory prop1``, ``theory converge``, ``plot SOURCE`` and ``report
+SOURCE`` (learning curves, tables and an HTML report of the runs under a folder), ``experiment
+NAME`` (one of the paper's figures: its sweep at a budget, then its report; ``experiment list``
+shows the table),
 ``list`` (algorithms and environments),
 ``help [command]``. Every bad key or value, and every unusable run folder or checkpoint, is a
 one-line error naming it and the valid choices, exit code 2.
@@ -33,6 +35,9 @@ commands:
   eval DIR           evaluate a run's saved policies (render=true: an animation of an episode)
   sweep out=DIR      train a grid of configurations (algo=happo,clip_happo hidden=[64],[128]),
                      one run folder each; again: skip finished, resume interrupted, retry failed
+  tune key=...       search hyperparameters with Optuna (space=paper/ppo, lr=1e-4:1e-3:log,
+                     clip=0.1,0.2): a run folder per trial; again: the study goes on
+  tune list          the named search spaces
   theory prop1       Proposition 1: ratio-product growth in the 2N-agent majority game
   theory converge    Algorithm 1 with exact updates on small cooperative games
   plot SOURCE        learning curves (IQM, bootstrap CIs) of the runs under SOURCE
@@ -54,6 +59,7 @@ examples:
   lvmarl report runs/mpe/simple_spread out=reports/simple_spread
   lvmarl sweep algo=happo,clip_happo env=mpe/simple_spread,mpe/simple_reference out=runs/grid
   lvmarl sweep file=sweep.yaml workers=2 backend=ray address=auto
+  lvmarl tune algo=clip_happo env=mpe/simple_spread space=paper/ppo trials=8 out=runs/tune
   lvmarl experiment paper/mpe budget=small
   lvmarl experiment paper/mamujoco budget=paper backend=ray address=auto workers=7
 """
@@ -105,9 +111,18 @@ def _train(argv: Sequence[str]) -> int:
 
     try:
         config, out = prepare_out_dir(config)
+        reporter = _trial_reporter(config)
     except ValueError as error:  # ConfigError included
         return _error(str(error))
-    return _report(train(config, out, task, store_programs=True), out)
+    summary = train(config, out, task, store_programs=True, on_evaluation=reporter)
+    return _report(summary, out)
+
+
+def _trial_reporter(config):
+    """The study's reporter when this run is a trial of ``lvmarl tune`` (tune/reporter.py)."""
+    from lvmarl.tune.reporter import reporter_from_environment
+
+    return reporter_from_environment(config.total_steps)
 
 
 @dataclass(frozen=True)
@@ -138,11 +153,13 @@ def _resume(argv: Sequence[str]) -> int:
         _use_compile_cache(config.compile_cache)
         task = make_task(config)
         resume = prepare_resume(config, task, options.resume, options.checkpoint)
+        reporter = _trial_reporter(config)
     except ValueError as error:  # ConfigError and CheckpointError included
         return _error(str(error))
     if resume.state is None:
         print(f"{options.resume}: no checkpoint yet; starting again from iteration 0")
-    return _report(train(config, resume=resume, store_programs=True), resume.run_dir)
+    summary = train(config, resume=resume, store_programs=True, on_evaluation=reporter)
+    return _report(summary, resume.run_dir)
 
 
 def _report(summary: dict, out) -> int:
@@ -168,6 +185,8 @@ def _report(summary: dict, out) -> int:
             print(f"seed {entry['seed']} stopped: {entry['reason']}")
     if summary["checkpoint_error"]:
         print(f"the last checkpoint could not be written: {summary['checkpoint_error']}")
+    if summary["status"] == "pruned":
+        print(f"stopped early: {summary['pruned']}")
     if summary["status"] == "interrupted":
         import signal
 
@@ -294,6 +313,25 @@ def _results(argv: Sequence[str]) -> int:
     return 0
 
 
+def _tune(argv: Sequence[str]) -> int:
+    if argv[:1] == ["list"]:
+        from lvmarl.tune.space import space_lines
+
+        if argv[1:]:
+            return _error("tune list takes no keys")
+        for line in space_lines():
+            print(line)
+        return 0
+    from lvmarl.tune import make_backend, plan_tune, run_tune, tune_values
+
+    try:
+        plan = plan_tune(tune_values(argv))
+        backend = make_backend(plan)  # Ray missing or unreachable is refused before any write
+    except ValueError as error:  # ConfigError included
+        return _error(str(error))
+    return run_tune(plan, backend)
+
+
 def _theory(argv: Sequence[str]) -> int:
     from lvmarl.theory import commands
 
@@ -354,6 +392,10 @@ def _help(argv: Sequence[str]) -> int:
         from lvmarl.experiments import ExperimentConfig
 
         cls = ExperimentConfig
+    elif argv[0] == "tune":
+        from lvmarl.tune import TuneConfig
+
+        cls = TuneConfig
     elif argv[0] == "results":
         from lvmarl.analysis.results_page import ResultsConfig
 
@@ -365,7 +407,7 @@ def _help(argv: Sequence[str]) -> int:
     else:
         return _error(
             f"no help for {' '.join(argv)!r}; try: train, eval, sweep, plot, report, theory prop1, "
-            "theory converge, experiment, results"
+            "theory converge, experiment, results, tune"
         )
     for key, default, text in describe(cls):
         print(f"  {key:24s} {default:28s} {text}")
@@ -375,6 +417,12 @@ def _help(argv: Sequence[str]) -> int:
         print(f"  {'checkpoint':24s} {'':28s} with resume: the iteration of an older checkpoint")
     if cls.__name__ == "ExperimentConfig":
         print("  lvmarl experiment list: the experiments (NAME), their grids and budgets")
+    if cls.__name__ == "TuneConfig":
+        print(
+            "  and every key of lvmarl help train: one value (fixed), choices to search "
+            "(clip=0.1,0.2; hidden=[64],[128]), a range (lr=1e-4:1e-3:log, n_envs=10:40), or keys "
+            "tied to one value (ppo_epochs+critic_epochs=5,10); lvmarl tune list: named spaces"
+        )
     if cls.__name__ == "SweepConfig":
         print(
             "  and every key of lvmarl help train: one value, or several to sweep (a comma list; "
@@ -397,6 +445,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _sweep(rest)
     if command == "theory":
         return _theory(rest)
+    if command == "tune":
+        return _tune(rest)
     if command in ("plot", "report"):
         return _analysis(command, rest)
     if command == "experiment":
@@ -409,7 +459,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _help(rest)
     return _error(
         f"unknown command {command!r}; valid choices: train, eval, theory, list, help, sweep, "
-        "plot, report, experiment, results"
+        "plot, report, experiment, results, tune"
     )
 
 
