@@ -119,18 +119,22 @@ def test_the_film_is_the_evaluated_episode(policy, seed_index, episode, steps):
     assert all(not np.array_equal(frames[t], frames[t + 1]) for t in range(len(frames) - 1))
 
 
-def _robot_pixels(model, render) -> float:
-    """The fraction of a frame's pixels that change when the robot's geometry is hidden."""
+def _pixels_of(model, render, geoms: np.ndarray) -> float:
+    """The fraction of a frame's pixels that change when the ``geoms`` (a mask) are hidden in
+    ``model``, the model ``render`` draws from."""
     shown = render()
-    robot = model.geom_bodyid != 0
     rgba, material = model.geom_rgba.copy(), model.geom_matid.copy()
-    model.geom_rgba[robot, 3] = 0.0  # MuJoCo draws no geom of alpha 0
-    model.geom_matid[robot] = -1
+    model.geom_rgba[geoms, 3] = 0.0  # MuJoCo draws no geom of alpha 0
+    model.geom_matid[geoms] = -1
     try:
         hidden = render()
     finally:
         model.geom_rgba[:], model.geom_matid[:] = rgba, material
     return float(np.any(shown != hidden, axis=-1).mean())
+
+
+def _robot_pixels(model, render) -> float:
+    return _pixels_of(model, render, model.geom_bodyid != 0)
 
 
 def _quiet_mujoco() -> None:
@@ -161,16 +165,27 @@ def _move_robot(model, data, metres: float) -> None:
     ],
 )
 def test_the_camera_follows_the_robot_on_every_task_family(name):
-    from lvmarl.envs.mamujoco import make_mamujoco
+    """A render environment's frames (``MujocoFrames`` on its simulation): the robot at its
+    start and 30 m further, and a floor under it 600 m further."""
+    from lvmarl.envs.mamujoco import FRAME_SIZE, make_mamujoco
+    from lvmarl.envs.mujoco_frames import MujocoFrames
 
-    env = make_mamujoco(name).make_render_env()
+    env = make_mamujoco(name).make_env()
+    base = env.single_agent_env.unwrapped
+    frames = MujocoFrames(base.model, base.data, *FRAME_SIZE)
+    drawn = frames.model  # the copy the frames are drawn from
     try:
         env.reset(seed=0)
-        base = env.single_agent_env.unwrapped
-        assert _robot_pixels(base.model, env.render) > 0.01
+        assert frames.render().shape == (FRAME_SIZE[1], FRAME_SIZE[0], 3)
+        assert _robot_pixels(drawn, frames.render) > 0.01
         _move_robot(base.model, base.data, 30.0)
-        assert _robot_pixels(base.model, env.render) > 0.01
+        assert _robot_pixels(drawn, frames.render) > 0.01
+        _move_robot(base.model, base.data, 570.0)
+        assert _robot_pixels(drawn, frames.render) > 0.01
+        floor = (drawn.geom_bodyid == 0) & (drawn.geom_type == 0)  # mjGEOM_PLANE
+        assert _pixels_of(drawn, frames.render, floor) > 0.2
     finally:
+        frames.close()
         env.close()
 
 
@@ -205,9 +220,9 @@ def test_a_model_without_a_track_camera_is_followed_by_its_root_body():
     mujoco.mj_forward(model, data)
     frames = MujocoFrames(model, data, 320, 240)
     try:
-        assert _robot_pixels(model, frames.render) > 0.01
+        assert _robot_pixels(frames.model, frames.render) > 0.01
         _move_robot(model, data, 30.0)
-        assert _robot_pixels(model, frames.render) > 0.01
+        assert _robot_pixels(frames.model, frames.render) > 0.01
     finally:
         frames.close()
 

@@ -7,12 +7,18 @@ named ``track`` that follows the centre of mass of the robot's root body (MuJoCo
 tracks its root body. Gymnasium's own ``render()`` does neither by default: without a camera
 name it uses a free camera that stays where the robot started.
 
+The frames are drawn from a copy of the model whose floor (the world's planes) is drawn 100
+times wider, with checkers of the same size: Gymnasium's floors are drawn 40 m wide, and a
+running robot leaves them within a few hundred steps. The simulation's own model is not
+changed (a plane's contacts do not depend on its drawn size anyway).
+
 The OpenGL backend is the one ``MUJOCO_GL`` names when the first frame is drawn (Gymnasium's
 offscreen viewer reads it then): ``egl`` or ``osmesa`` on a machine without a display.
 """
 
 from __future__ import annotations
 
+import copy
 from typing import Any
 
 import numpy as np
@@ -23,6 +29,7 @@ TRACK_CAMERA = "track"
 _SIDE_AZIMUTH = 90.0
 _SIDE_ELEVATION = -20.0
 _DISTANCE_PER_RADIUS = 3.0
+FLOOR_SCALE = 100.0
 
 
 def robot_radius(model: Any, data: Any) -> float:
@@ -53,12 +60,28 @@ def aim_film_camera(camera: Any, model: Any, data: Any) -> Any:
     return camera
 
 
+def drawing_model(model: Any) -> Any:
+    """A copy of ``model`` to draw frames from: the planes of the world body drawn
+    ``FLOOR_SCALE`` times wider, their texture repeated as many times more (same checkers)."""
+    import mujoco
+
+    drawn = copy.deepcopy(model)
+    planes = (drawn.geom_type == mujoco.mjtGeom.mjGEOM_PLANE) & (drawn.geom_bodyid == 0)
+    for geom in np.flatnonzero(planes):
+        drawn.geom_size[geom, :2] *= FLOOR_SCALE
+        material = drawn.geom_matid[geom]
+        if material >= 0 and not drawn.mat_texuniform[material]:
+            drawn.mat_texrepeat[material] *= FLOOR_SCALE
+    return drawn
+
+
 class MujocoFrames:
     """RGB frames [height, width, 3] (uint8) of ``data``, a simulation of ``model``, through
-    ``aim_film_camera``'s camera. The OpenGL context is made when the first frame is drawn."""
+    ``aim_film_camera``'s camera, drawn with ``drawing_model(model)``. The OpenGL context is
+    made when the first frame is drawn."""
 
     def __init__(self, model: Any, data: Any, width: int, height: int):
-        self.model, self.data = model, data
+        self.model, self.data = drawing_model(model), data
         self.width, self.height = width, height
         self._viewer: Any = None
 
