@@ -235,5 +235,6 @@ def test_coordinated_update_uses_joint_minibatches():
     for epoch in range(2):
         samples = seen[2 * epoch : 2 * epoch + 2, 0, :, 1].reshape(-1)
         np.testing.assert_array_equal(np.sort(samples), np.arange(size))
-    np.testing.assert_array_equal(metrics["agent"], np.arange(num_agents))
-    np.testing.assert_array_equal(metrics["weight_mean"], np.ones(num_agents))
+    # every agent at once: the metrics are by agent only, with no update order
+    assert metrics.scalars == {} and metrics.by_position == {}
+    np.testing.assert_array_equal(metrics.by_agent["weight_mean"], np.ones(num_agents))

@@ -157,13 +157,17 @@ def test_update_is_the_same_for_jax_and_host_trajectories():
     )
     for a, b in zip(jax.tree.leaves(from_chunk), jax.tree.leaves(from_host), strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)
-    for name in host_metrics:
+    chunk_leaves, chunk_tree = jax.tree_util.tree_flatten_with_path(chunk_metrics)
+    assert chunk_tree == jax.tree.structure(host_metrics)
+    for (path, chunk_value), host_value in zip(
+        chunk_leaves, jax.tree.leaves(host_metrics), strict=True
+    ):
         np.testing.assert_allclose(
-            np.asarray(chunk_metrics[name])[:, 0],
-            np.asarray(host_metrics[name]),
+            np.asarray(chunk_value)[:, 0],
+            np.asarray(host_value),
             rtol=1e-4,
             atol=1e-6,
-            err_msg=name,
+            err_msg=jax.tree_util.keystr(path),
         )
 
 

@@ -8,10 +8,13 @@ import csv
 import importlib.util
 import struct
 
+import numpy as np
 import pytest
 
 from lvmarl import cli
+from lvmarl.algorithms.metrics import UpdateMetrics
 from lvmarl.logging import loggers
+from lvmarl.logging.metrics import column_name, flatten_iteration, logger_tag, logger_tags
 
 TINY = [
     "env=mpe/simple_spread",
@@ -43,11 +46,35 @@ def read_scalars(path):
 
 
 def test_scalar_names():
-    assert loggers.scalar_name("adv_var_pos_2") == "adv_var/pos_2"
-    assert loggers.scalar_name("approx_kl_agent_0") == "approx_kl/agent_0"
-    assert loggers.scalar_name("train_return") == "train_return"
+    """Each number's column and logger name are made together from its metric and index."""
+    assert column_name("adv_variance", "position", 2) == "adv_var_pos_2"
+    assert logger_tag("adv_variance", "position", 2) == "adv_var/pos_2"
+    assert column_name("approx_kl", "agent", 0) == "approx_kl_agent_0"
+    assert logger_tag("approx_kl", "agent", 0) == "approx_kl/agent_0"
+    assert column_name("train_return") == logger_tag("train_return") == "train_return"
+    # one iteration of two agents (stacked [iterations, ...]), as the training loop gets it
+    metrics = UpdateMetrics(
+        scalars={"critic_loss": np.array([0.5])},
+        by_position={"adv_variance": np.array([[1.0, 0.75]]), "order": np.array([[1, 0]])},
+        by_agent={"approx_kl": np.array([[0.01, 0.02]])},
+    )
+    row = flatten_iteration(metrics, 0)
+    assert row == {
+        "critic_loss": 0.5,
+        "adv_var_pos_0": 1.0,
+        "adv_var_pos_1": 0.75,
+        "order_pos_0": 1,
+        "order_pos_1": 0,
+        "approx_kl_agent_0": 0.01,
+        "approx_kl_agent_1": 0.02,
+    }
+    tags = logger_tags(metrics)
+    assert tags["adv_var_pos_1"] == "adv_var/pos_1" and tags["order_pos_0"] == "order/pos_0"
+    assert tags["approx_kl_agent_1"] == "approx_kl/agent_1" and tags["critic_loss"] == "critic_loss"
+    full = {"seed": 1, "iteration": 2, "env_steps": 100, "eval_return": "", **row}
+    assert loggers.scalars(full, tags) == {tags[column]: value for column, value in row.items()}
     row = {"seed": 1, "iteration": 2, "env_steps": 100, "eval_return": "", "critic_loss": 0.5}
-    assert loggers.scalars(row) == {"critic_loss": 0.5}
+    assert loggers.scalars(row, {}) == {"critic_loss": 0.5}
 
 
 def _one_line_error(capsys, *fragments):

@@ -240,9 +240,11 @@ def test_sequential_update_ignores_a_dead_agents_samples():
         strict=True,
     ):
         np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-6)
+    # the order is 0, 1: position 1 is agent 1
+    filed = {**metrics.by_position, **metrics.by_agent}
     for name in ("policy_loss", "entropy", "approx_kl", "adv_variance"):
-        np.testing.assert_allclose(metrics[name][1], metrics1[name], rtol=1e-4, err_msg=name)
-    np.testing.assert_allclose(metrics["factor_mean"][1], factor[alive].mean(), rtol=1e-5)
-    np.testing.assert_allclose(metrics["factor_max"][1], factor[alive].max(), rtol=1e-5)
-    np.testing.assert_allclose(metrics["weight_mean"][1], weight[alive].mean(), rtol=1e-5)
-    np.testing.assert_allclose(metrics["weight_max"][1], weight[alive].max(), rtol=1e-5)
+        np.testing.assert_allclose(filed[name][1], metrics1[name], rtol=1e-4, err_msg=name)
+    np.testing.assert_allclose(filed["factor_mean"][1], factor[alive].mean(), rtol=1e-5)
+    np.testing.assert_allclose(filed["factor_max"][1], factor[alive].max(), rtol=1e-5)
+    np.testing.assert_allclose(filed["weight_mean"][1], weight[alive].mean(), rtol=1e-5)
+    np.testing.assert_allclose(filed["weight_max"][1], weight[alive].max(), rtol=1e-5)

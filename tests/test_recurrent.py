@@ -151,8 +151,8 @@ def run_iteration(tmp_path, **values):
 def check_iteration(tmp_path, learner, state, new_state, new_rollout, metrics):
     """Finite metrics, moved parameters, carried hidden states, and a checkpoint of the state
     that restores them exactly."""
-    for name, value in jax.device_get(metrics).items():
-        assert np.all(np.isfinite(value)), f"{name} = {value}"
+    for path, value in jax.tree_util.tree_flatten_with_path(jax.device_get(metrics))[0]:
+        assert np.all(np.isfinite(value)), f"{jax.tree_util.keystr(path)} = {value}"
     for before, after in ((state.actor_params, new_state.actor_params),) + (
         (state.critic_params, new_state.critic_params),
     ):
@@ -182,10 +182,11 @@ def test_clip_happo_update_on_simple_spread(tmp_path, rolled):
     learner, state, rollout_state, tr = rolled
     new_state, metrics = jax.jit(learner.update)(state, tr)
     check_iteration(tmp_path, learner, state, new_state, rollout_state, metrics)
-    assert metrics["factor_mean_pos"][0] == 1.0
-    assert metrics["factor_max_pos"][1] != 1.0  # the first agent's ratios reached the second
-    assert np.all(np.asarray(metrics["weight_max_pos"]) <= 1.0)
-    assert float(metrics["episodes"]) > 0
+    positions = metrics.by_position
+    assert positions["factor_mean"][0] == 1.0
+    assert positions["factor_max"][1] != 1.0  # the first agent's ratios reached the second
+    assert np.all(np.asarray(positions["weight_max"]) <= 1.0)
+    assert float(metrics.scalars["episodes"]) > 0
 
 
 @pytest.mark.slow

@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from lvmarl.algorithms.metrics import REDUCTIONS
 from lvmarl.algorithms.ppo import make_optimizer, make_ppo_step
 from lvmarl.algorithms.types import ActorBatch, ActorStep, masked_variance
 from lvmarl.networks.distributions import Gaussian
@@ -147,28 +148,36 @@ def test_sequential_weights_by_position(kind):
     _, _, metrics = run_fake(kind)
     factors = expected_factors()
     weights = expected_weight(factors, kind)
-    np.testing.assert_array_equal(metrics["agent"], ORDER)
-    np.testing.assert_array_equal(metrics["weight_seen"][0], np.ones(B))  # position 0: weight 1
-    np.testing.assert_allclose(metrics["weight_seen"], weights, rtol=1e-4)
+    np.testing.assert_array_equal(metrics.by_position["order"], ORDER)
+    np.testing.assert_array_equal(
+        metrics.by_position["weight_seen"][0], np.ones(B)
+    )  # position 0: weight 1
+    np.testing.assert_allclose(metrics.by_position["weight_seen"], weights, rtol=1e-4)
     for position, agent in enumerate(ORDER):
         active = ACTIVE[agent] == 1
         np.testing.assert_allclose(
-            metrics["weight_mean"][position], weights[position][active].mean(), rtol=1e-4
+            metrics.by_position["weight_mean"][position],
+            weights[position][active].mean(),
+            rtol=1e-4,
         )
         np.testing.assert_allclose(
-            metrics["weight_max"][position], weights[position][active].max(), rtol=1e-4
+            metrics.by_position["weight_max"][position], weights[position][active].max(), rtol=1e-4
         )
         # the stored factor is the unclipped product, whatever the weight kind
         np.testing.assert_allclose(
-            metrics["factor_mean"][position], factors[position][active].mean(), rtol=1e-4
+            metrics.by_position["factor_mean"][position],
+            factors[position][active].mean(),
+            rtol=1e-4,
         )
         np.testing.assert_allclose(
-            metrics["factor_max"][position], factors[position][active].max(), rtol=1e-4
+            metrics.by_position["factor_max"][position], factors[position][active].max(), rtol=1e-4
         )
     if kind == "clipped":
-        assert metrics["factor_max"][2] == pytest.approx(1.8, rel=1e-4)  # sample 4 is inactive
-        assert metrics["weight_max"][2] == pytest.approx(1.0, rel=1e-6)
-        assert metrics["weight_seen"][2][0] == pytest.approx(0.8, rel=1e-4)
+        assert metrics.by_position["factor_max"][2] == pytest.approx(
+            1.8, rel=1e-4
+        )  # sample 4 is inactive
+        assert metrics.by_position["weight_max"][2] == pytest.approx(1.0, rel=1e-6)
+        assert metrics.by_position["weight_seen"][2][0] == pytest.approx(0.8, rel=1e-4)
 
 
 def test_sequential_advantages_normalized_per_agent_over_active_samples():
@@ -178,14 +187,16 @@ def test_sequential_advantages_normalized_per_agent_over_active_samples():
     for position, agent in enumerate(ORDER):
         live = raw[agent][ACTIVE[agent] == 1]
         expected = (raw[agent] - live.mean()) / (live.std() + 1e-5)
-        np.testing.assert_allclose(metrics["advantage_seen"][position], expected, rtol=1e-4)
+        np.testing.assert_allclose(
+            metrics.by_position["advantage_seen"][position], expected, rtol=1e-4
+        )
         # the position's diagnostic is the variance of w·Â over the agent's active samples
         w = expected_weight(expected_factors(), "clipped")[position]
         active = ACTIVE[agent] == 1
         np.testing.assert_allclose(
-            metrics["adv_variance"][position], (w * expected)[active].var(), rtol=1e-4
+            metrics.by_position["adv_variance"][position], (w * expected)[active].var(), rtol=1e-4
         )
-    np.testing.assert_allclose(metrics["lr_seen"], 0.25)
+    np.testing.assert_allclose(metrics.by_position["lr_seen"], 0.25)
 
 
 def test_sequential_updates_each_agent_once_in_place():
@@ -200,15 +211,17 @@ def test_simultaneous_update_weight_one_and_per_agent_normalization():
     new_params, new_opt, metrics = jax.device_get(
         update(params, opt_state, data, jax.random.PRNGKey(0), 0.1)
     )
-    np.testing.assert_array_equal(metrics["weight_seen"], np.ones((N, B)))
-    np.testing.assert_array_equal(metrics["agent"], np.arange(N))
+    np.testing.assert_array_equal(metrics.by_position["weight_seen"], np.ones((N, B)))
+    np.testing.assert_array_equal(metrics.by_position["order"], np.arange(N))
     np.testing.assert_allclose(new_params["mean"], MEAN0 + DELTA, rtol=1e-6)
     np.testing.assert_array_equal(new_opt["count"], np.ones(N))
     raw = np.asarray(data.advantage, np.float64)
     for agent in range(N):
         live = raw[agent][ACTIVE[agent] == 1]
         expected = (raw[agent] - live.mean()) / (live.std() + 1e-5)
-        np.testing.assert_allclose(metrics["advantage_seen"][agent], expected, rtol=1e-4)
+        np.testing.assert_allclose(
+            metrics.by_position["advantage_seen"][agent], expected, rtol=1e-4
+        )
 
     # shared: one parameter set, one step on all agents' samples pooled
     shared_params = jax.tree.map(lambda x: x[:1], params)
@@ -219,9 +232,10 @@ def test_simultaneous_update_weight_one_and_per_agent_normalization():
     )
     np.testing.assert_allclose(new_params["mean"], MEAN0[:1] + DELTA[:1], rtol=1e-6)
     np.testing.assert_array_equal(new_opt["count"], [1])
-    np.testing.assert_array_equal(metrics["batch_size"], np.full(N, N * B))
-    np.testing.assert_array_equal(metrics["weight_sum"], np.full(N, N * B))
-    np.testing.assert_array_equal(metrics["weight_mean"], np.ones(N))
+    np.testing.assert_array_equal(metrics.by_position["batch_size"], np.full(N, N * B))
+    np.testing.assert_array_equal(metrics.by_position["weight_sum"], np.full(N, N * B))
+    # no previous agent, so no weight or factor metrics (rather than columns of ones)
+    assert not {"weight_mean", "weight_max", "factor_mean", "factor_max"} & set(metrics.by_position)
 
 
 # -- the real PPO step ----------------------------------------------------------------------
@@ -281,10 +295,14 @@ def test_ppo_happo_and_clip_happo_differ_when_a_factor_exceeds_one():
     # agent 0 (position 0) trains with weight 1 either way
     for a, b in zip(leaves_of_agent(raw_params, 0), leaves_of_agent(clip_params, 0), strict=True):
         np.testing.assert_array_equal(a, b)
-    assert raw_metrics["factor_max"][1] > 1.0  # agent 0's update raised some ratios above 1
-    np.testing.assert_array_equal(raw_metrics["factor_max"], clip_metrics["factor_max"])
-    assert raw_metrics["weight_max"][1] > 1.0
-    assert clip_metrics["weight_max"][1] == 1.0
+    assert (
+        raw_metrics.by_position["factor_max"][1] > 1.0
+    )  # agent 0's update raised some ratios above 1
+    np.testing.assert_array_equal(
+        raw_metrics.by_position["factor_max"], clip_metrics.by_position["factor_max"]
+    )
+    assert raw_metrics.by_position["weight_max"][1] > 1.0
+    assert clip_metrics.by_position["weight_max"][1] == 1.0
     differs = [
         not np.array_equal(a, b)
         for a, b in zip(
@@ -307,8 +325,10 @@ def test_ppo_happo_and_clip_happo_identical_when_every_factor_at_most_one():
     data = data._replace(old_log_prob=old)
     raw_params, _, raw_metrics = run_ppo("raw", data, params)
     clip_params, _, clip_metrics = run_ppo("clipped", data, params)
-    assert raw_metrics["factor_max"][1] <= 1.0
-    np.testing.assert_array_equal(raw_metrics["weight_mean"], clip_metrics["weight_mean"])
+    assert raw_metrics.by_position["factor_max"][1] <= 1.0
+    np.testing.assert_array_equal(
+        raw_metrics.by_position["weight_mean"], clip_metrics.by_position["weight_mean"]
+    )
     for agent in (0, 1):
         for a, b in zip(
             leaves_of_agent(raw_params, agent), leaves_of_agent(clip_params, agent), strict=True
@@ -339,7 +359,7 @@ def test_weight_clip_one_is_clip_happo_and_a_huge_one_is_happo():
     raw = run_ppo("raw", data, params)
     one = run("clipped", jnp.ones(2))
     huge = run("clipped", jnp.full(2, 1e30))
-    assert raw[2]["factor_max"][1] > 1.0  # the clip matters on this problem
+    assert raw[2].by_position["factor_max"][1] > 1.0  # the clip matters on this problem
     for a, b in zip(jax.tree.leaves(one), jax.tree.leaves(clipped), strict=True):
         np.testing.assert_array_equal(a, b)
     for a, b in zip(jax.tree.leaves(huge), jax.tree.leaves(raw), strict=True):
@@ -365,9 +385,9 @@ def test_thresholds_by_position():
     )
     factors = expected_factors()
     expected = np.minimum(factors, np.asarray(thresholds)[:, None])
-    np.testing.assert_allclose(metrics["weight_seen"], expected, rtol=1e-5)
-    assert metrics["weight_seen"][1][0] == pytest.approx(1.2)  # M = 2 clipped to 1.2
-    assert metrics["weight_seen"][2][0] == pytest.approx(0.8, rel=1e-5)  # M = 0.8 < 0.9
+    np.testing.assert_allclose(metrics.by_position["weight_seen"], expected, rtol=1e-5)
+    assert metrics.by_position["weight_seen"][1][0] == pytest.approx(1.2)  # M = 2 clipped to 1.2
+    assert metrics.by_position["weight_seen"][2][0] == pytest.approx(0.8, rel=1e-5)  # M = 0.8 < 0.9
 
 
 # -- the interleaved scheme of a shared actor ---------------------------------------------------
@@ -395,6 +415,14 @@ def shared_problem(num_agents: int = 2):
         active=jnp.ones((num_agents, SHARED_B)),
     )
     return data
+
+
+@pytest.fixture(autouse=True)
+def declare_fake_metrics(monkeypatch):
+    """The fake steps' own reports (what they were given) are averaged over the updates like
+    every step metric; a metric without a declared reduction is refused."""
+    for name in ("weight_seen", "advantage_seen", "lr_seen", "weight_sum", "batch_size"):
+        monkeypatch.setitem(REDUCTIONS, name, "mean")
 
 
 def shared_apply(params, obs, mask):
@@ -468,11 +496,13 @@ def test_interleaved_steps_order_and_factor_reset():
     for epoch in range(epochs):
         seen = ids[epoch * 4 : epoch * 4 + 4 : 2, :, 1].reshape(-1)
         np.testing.assert_array_equal(np.sort(seen), np.arange(SHARED_B))
-    np.testing.assert_array_equal(metrics["agent"], order)
-    np.testing.assert_array_equal(metrics["weight_mean"][0], 1.0)
+    np.testing.assert_array_equal(metrics.by_position["order"], order)
+    np.testing.assert_array_equal(metrics.by_position["weight_mean"][0], 1.0)
     # raw weights are the factor: the position's metrics average (max) over the 6 updates
-    np.testing.assert_allclose(metrics["factor_mean"][1], weights[1::2].mean(), rtol=1e-5)
-    np.testing.assert_allclose(metrics["factor_max"][1], weights[1::2].max(), rtol=1e-6)
+    np.testing.assert_allclose(
+        metrics.by_position["factor_mean"][1], weights[1::2].mean(), rtol=1e-5
+    )
+    np.testing.assert_allclose(metrics.by_position["factor_max"][1], weights[1::2].max(), rtol=1e-6)
 
 
 def test_interleaved_clipped_weight_never_exceeds_one():
@@ -480,8 +510,8 @@ def test_interleaved_clipped_weight_never_exceeds_one():
     step = logging_step(3 * 2, 2, 1)
     _, opt_state, metrics = run_interleaved(step, data, jnp.array([0, 1, 2]), kind="clipped")
     assert np.all(opt_state["weights"] <= 1.0)
-    assert np.all(metrics["weight_max"] <= 1.0)
-    assert metrics["factor_max"][2] > 1.0  # the clip mattered
+    assert np.all(metrics.by_position["weight_max"] <= 1.0)
+    assert metrics.by_position["factor_max"][2] > 1.0  # the clip mattered
 
 
 def test_interleaved_with_one_agent_is_plain_ppo():
@@ -503,8 +533,8 @@ def test_interleaved_with_one_agent_is_plain_ppo():
         for a, b in zip(jax.tree.leaves(p1), jax.tree.leaves(shared), strict=True)
     )
     assert moved
-    np.testing.assert_allclose(m1["policy_loss"], m2["policy_loss"], rtol=1e-5)
-    np.testing.assert_array_equal(m1["weight_max"], [1.0])
+    np.testing.assert_allclose(m1.by_agent["policy_loss"], m2.by_agent["policy_loss"], rtol=1e-5)
+    np.testing.assert_array_equal(m1.by_position["weight_max"], [1.0])
 
 
 def test_interleaved_counts_optimizer_steps_with_the_ppo_step():
@@ -519,5 +549,7 @@ def test_interleaved_counts_optimizer_steps_with_the_ppo_step():
     )
     counts = [x for x in jax.tree.leaves(new_opt) if x.dtype == np.int32]
     assert counts and all(int(c[0]) == 2 * 3 * 2 for c in counts)
-    assert metrics["weight_mean"][0] == 1.0 and metrics["factor_max"][1] > 1.0
-    assert np.all(metrics["weight_max"] <= 1.0)
+    assert (
+        metrics.by_position["weight_mean"][0] == 1.0 and metrics.by_position["factor_max"][1] > 1.0
+    )
+    assert np.all(metrics.by_position["weight_max"] <= 1.0)

@@ -26,6 +26,7 @@ from lvmarl.config import build
 from lvmarl.training.config import TrainConfig
 from lvmarl.training.learner import Learner
 from lvmarl.training.loop import make_task, train
+from lvmarl.training.schemes import scheme_for
 
 TINY = dict(n_envs=4, rollout_len=25, hidden=(16, 16), ppo_epochs=1, critic_epochs=1)
 BASE_ALGO = "clip_happo"
@@ -244,17 +245,29 @@ def changed(before, after) -> bool:
 def check_iteration(task, learner, states, metrics):
     """What every algorithm's iteration must satisfy."""
     n = task.num_agents
-    coordinated = learner.spec.weight == "others_clipped"
+    scheme = scheme_for(learner.spec)
     for i, m in enumerate(metrics):
-        for name, value in m.items():
-            assert np.all(np.isfinite(value)), f"iteration {i}: {name} = {value}"
-        assert int(m["env_steps"]) == 100 * (i + 1)
+        for path, value in jax.tree_util.tree_flatten_with_path(m)[0]:
+            assert np.all(np.isfinite(value)), (
+                f"iteration {i}: {jax.tree_util.keystr(path)} = {value}"
+            )
+        assert int(m.scalars["env_steps"]) == 100 * (i + 1)
         # rollout_len 25 = the episode length: each of the 4 envs ends one episode
-        assert float(m["episodes"]) == 4.0
-        assert sorted(m["order_pos"].tolist()) == list(range(n))
-        assert m["adv_variance_pos"].shape == (n,)
-        if not coordinated:  # CoPPO weighs every agent by the others' ratios
-            assert m["weight_mean_pos"][0] == 1.0 and m["factor_mean_pos"][0] == 1.0
+        assert float(m.scalars["episodes"]) == 4.0
+        assert {"policy_loss", "entropy", "approx_kl", "grad_norm"} <= set(m.by_agent)
+        if scheme == "coordinated":
+            # CoPPO moves every agent at once, weighed by the others' ratios: no update order
+            assert m.by_position == {}
+            assert m.by_agent["adv_variance"].shape == (n,)
+            continue
+        assert sorted(m.by_position["order"].tolist()) == list(range(n))
+        assert m.by_position["adv_variance"].shape == (n,)
+        if scheme == "simultaneous":  # no previous agents, so no weight or factor
+            assert not {"weight_mean", "weight_max", "factor_mean", "factor_max"} & set(
+                m.by_position
+            )
+        else:
+            assert m.by_position["weight_mean"][0] == 1.0 and m.by_position["factor_mean"][0] == 1.0
     for before, after in zip(states[:-1], states[1:], strict=True):
         for p in range(learner.num_actor_sets):
             old, new = (jax.tree.map(lambda x, p=p: x[p], s.actor_params) for s in (before, after))
@@ -284,22 +297,24 @@ def test_algorithm_iteration_on_simple_spread(algo):
     critics = {x.shape[0] for x in jax.tree.leaves(states[0].critic_params)}
     assert critics == {n if spec.critic == "local" else 1}
     for m in metrics:
+        positions = m.by_position
         if spec.weight == "others_clipped":
             # CoPPO: clip(Π_{i≠m} r_i, 1 ± ε₂) for every agent, all of them at once
             eps = learner.config.coppo_clip_others
-            np.testing.assert_array_equal(m["order_pos"], np.arange(n))
-            assert np.all(m["weight_max_pos"] <= 1.0 + eps + 1e-6)
-            assert np.all(m["weight_mean_pos"] >= 1.0 - eps - 1e-6)
-            assert np.all(m["factor_max_pos"] >= m["weight_max_pos"] - 1e-6)
+            agents = m.by_agent
+            assert "order" not in positions
+            assert np.all(agents["weight_max"] <= 1.0 + eps + 1e-6)
+            assert np.all(agents["weight_mean"] >= 1.0 - eps - 1e-6)
+            assert np.all(agents["factor_max"] >= agents["weight_max"] - 1e-6)
             continue
         if spec.update == "simultaneous":
-            np.testing.assert_array_equal(m["weight_max_pos"], np.ones(n))
-            np.testing.assert_array_equal(m["order_pos"], np.arange(n))
+            assert "weight_max" not in positions  # weight 1: nothing to report
+            np.testing.assert_array_equal(positions["order"], np.arange(n))
         elif spec.weight == "raw":
-            np.testing.assert_allclose(m["weight_max_pos"], m["factor_max_pos"], rtol=1e-6)
+            np.testing.assert_allclose(positions["weight_max"], positions["factor_max"], rtol=1e-6)
         else:
-            assert np.all(m["weight_max_pos"] <= 1.0)
-        assert m["adv_variance_pos"][0] == pytest.approx(1.0, abs=1e-3)
+            assert np.all(positions["weight_max"] <= 1.0)
+        assert positions["adv_variance"][0] == pytest.approx(1.0, abs=1e-3)
 
 
 @pytest.mark.parametrize(
@@ -312,8 +327,8 @@ def test_sequential_family_with_a_shared_actor(algo):
     check_iteration(task, learner, states, metrics)
     assert {x.shape[0] for x in jax.tree.leaves(states[0].actor_params)} == {1}
     for m in metrics:
-        assert np.all(m["weight_max_pos"] <= 1.0)
-        assert m["adv_variance_pos"][0] == pytest.approx(1.0, abs=1e-3)
+        assert np.all(m.by_position["weight_max"] <= 1.0)
+        assert m.by_position["adv_variance"][0] == pytest.approx(1.0, abs=1e-3)
 
 
 def test_fixed_order_keeps_positions():
@@ -322,9 +337,9 @@ def test_fixed_order_keeps_positions():
     task, learner, states, metrics, _ = iterate(dict(algo="happo", fixed_order=True), count=3)
     check_iteration(task, learner, states, metrics)
     for m in metrics:
-        np.testing.assert_array_equal(m["order_pos"], np.arange(task.num_agents))
+        np.testing.assert_array_equal(m.by_position["order"], np.arange(task.num_agents))
         # position 0 is agent 0, trained with weight 1
-        assert m["adv_variance_pos"][0] == pytest.approx(1.0, abs=1e-3)
+        assert m.by_position["adv_variance"][0] == pytest.approx(1.0, abs=1e-3)
 
 
 # clip_happo on the TINY problem with 2 epochs × 2 minibatches, recorded from the code before the
@@ -342,6 +357,14 @@ RECORDED_CLIP_HAPPO = {
     (1, "adv_variance_pos"): [0.9755566716194153, 0.9405276775360107, 0.940625786781311],
     (1, "factor_max_pos"): [1.0, 1.105493426322937, 1.2028931379318237],
 }
+# where each recorded metric is in the iteration's ``UpdateMetrics``
+RECORDED_FIELDS = {
+    "train_return": ("scalars", "train_return"),
+    "critic_loss": ("scalars", "critic_loss"),
+    "policy_loss_agent": ("by_agent", "policy_loss"),
+    "adv_variance_pos": ("by_position", "adv_variance"),
+    "factor_max_pos": ("by_position", "factor_max"),
+}
 
 
 @pytest.mark.skipif(jax.default_backend() != "cpu", reason="numbers recorded on the CPU backend")
@@ -357,7 +380,8 @@ def test_clip_happo_matches_recorded_numbers():
     ``test_same_seed_gives_identical_metrics``."""
     _, _, _, metrics, _ = iterate(dict(algo="clip_happo", ppo_epochs=2, num_minibatches=2))
     for (iteration, name), values in RECORDED_CLIP_HAPPO.items():
-        got = np.atleast_1d(np.asarray(metrics[iteration][name]))
+        group, field = RECORDED_FIELDS[name]
+        got = np.atleast_1d(np.asarray(getattr(metrics[iteration], group)[field]))
         np.testing.assert_allclose(
             got, np.float32(values), rtol=2e-4, atol=1e-6, err_msg=f"{iteration} {name}"
         )
@@ -375,7 +399,9 @@ def test_speaker_listener_continuous_pads_observations_and_actions():
     # update, at σ = 0.5·sigmoid(1) in every real dimension: padded dimensions must not count.
     sigma = 0.5 / (1.0 + np.exp(-1.0))
     per_dim = 0.5 + 0.5 * np.log(2 * np.pi) + np.log(sigma)
-    np.testing.assert_allclose(metrics[0]["entropy_agent"], [3 * per_dim, 5 * per_dim], rtol=1e-5)
+    np.testing.assert_allclose(
+        metrics[0].by_agent["entropy"], [3 * per_dim, 5 * per_dim], rtol=1e-5
+    )
 
 
 def test_speaker_listener_discrete_masks_padded_actions():
@@ -387,7 +413,9 @@ def test_speaker_listener_discrete_masks_padded_actions():
     # Near-uniform initial policies (head gain 0.01) over each agent's own actions: the speaker's
     # two padded actions are unavailable, so its entropy is log 3, not log 5. The shared actor's
     # metrics pool both agents, so both report the pooled mean (log 3 + log 5) / 2.
-    np.testing.assert_allclose(metrics[0]["entropy_agent"], (np.log(3) + np.log(5)) / 2, rtol=1e-3)
+    np.testing.assert_allclose(
+        metrics[0].by_agent["entropy"], (np.log(3) + np.log(5)) / 2, rtol=1e-3
+    )
     dist = learner.policy(
         jax.tree.map(lambda x: x[0], states[-1].actor_params),
         rollout_state.observation.obs[:, 0],
@@ -437,10 +465,10 @@ def test_fp_state_one_critic_valued_per_agent():
         _, values, advantages, _ = learner.advantages(states[-1], trajectory)
         assert values.shape == (config.rollout_len, config.n_envs, n)
         pooled = normalize_advantages(advantages, trajectory.observation.active)
-        first = int(m["order_pos"][0])
+        first = int(m.by_position["order"][0])
         expected = float(np.var(np.asarray(pooled[..., first])))
         assert abs(expected - 1.0) > 1e-3  # per-agent normalization would give 1
-        assert float(m["adv_variance_pos"][0]) == pytest.approx(expected, rel=1e-3)
+        assert float(m.by_position["adv_variance"][0]) == pytest.approx(expected, rel=1e-3)
         states.append(state)
         metrics.append(jax.device_get(m))
     check_iteration(task, learner, jax.device_get(states), metrics)

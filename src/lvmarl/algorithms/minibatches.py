@@ -6,7 +6,6 @@ from collections.abc import Callable
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 
 
 def run_epochs(
@@ -37,8 +36,3 @@ def run_epochs(
         return jax.lax.scan(update, carry, minibatches)
 
     return jax.lax.scan(one_epoch, carry, jax.random.split(key, epochs))
-
-
-def minibatch_mean(metrics: Any) -> Any:
-    """Average metrics stacked [epochs, num_minibatches, ...] over the epoch×minibatch updates."""
-    return jax.tree.map(lambda m: jnp.mean(m, axis=(0, 1)), metrics)

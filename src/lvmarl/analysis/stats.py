@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from lvmarl.analysis.runs import Group
+from lvmarl.logging.metrics import column_name
 
 
 class MissingExtra(ImportError):
@@ -138,18 +139,15 @@ def finals(group: Group, metric: str) -> np.ndarray:
     return np.array([s.final(metric) for s in group.samples])
 
 
-def position_columns(group: Group, prefixes: tuple[str, ...] = ("adv_var", "adv_variance")):
-    """The per-position weighted-advantage variance columns ``<prefix>_pos_k``, by k."""
-    names = group.columns()
-    for prefix in prefixes:
-        found = {}
-        for name in names:
-            head, _, k = name.rpartition("_pos_")
-            if head == prefix and k.isdigit():
-                found[int(k)] = name
-        if found:
-            return [found[k] for k in sorted(found)]
-    return []
+def position_columns(group: Group, metric: str = "adv_variance") -> list[str]:
+    """The columns of ``metric`` by update position that the group's runs log, position 0 first
+    (by default the weighted-advantage variance, ``adv_var_pos_k``); empty for a group that
+    has no update positions (CoPPO) or does not log ``metric``."""
+    names = set(group.columns())
+    columns = []
+    while (column := column_name(metric, "position", len(columns))) in names:
+        columns.append(column)
+    return columns
 
 
 def tail_mean(values: np.ndarray, tail: float = 0.25) -> float:

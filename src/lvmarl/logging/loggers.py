@@ -2,7 +2,8 @@
 
 ``lvmarl train logger=csv,tensorboard,wandb``: the CSV file is always written; the others get
 the same scalars, one stream per seed, at step = environment steps, with per-position and
-per-agent columns as ``name/pos_k`` and ``name/agent_i``. Both write under the run folder:
+per-agent columns as ``name/pos_k`` and ``name/agent_i`` (``metrics.logger_tag``, named beside
+the columns). Both write under the run folder:
 ``tensorboard/seed_<s>/`` and ``wandb/``. W&B runs in offline mode, so it needs no network or
 account (``wandb sync`` uploads a folder later).
 """
@@ -12,7 +13,6 @@ from __future__ import annotations
 import importlib.util
 import math
 import os
-import re
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -20,7 +20,6 @@ from typing import Any
 LOGGERS = ("csv", "tensorboard", "wandb")
 # logger -> (the module it imports, the extra of pyproject.toml that installs it)
 PACKAGES = {"tensorboard": ("tensorboardX", "tensorboard"), "wandb": ("wandb", "wandb")}
-_GROUPED = re.compile(r"^(?P<name>.+)_(?P<kind>pos|agent)_(?P<index>\d+)$")
 # columns that index a row rather than measure anything
 _INDEX_COLUMNS = ("seed", "iteration", "env_steps")
 
@@ -39,25 +38,17 @@ def check_loggers(names: Sequence[str]) -> None:
                 )
 
 
-def scalar_name(column: str) -> str:
-    """``adv_var_pos_2`` -> ``adv_var/pos_2``, ``approx_kl_agent_0`` -> ``approx_kl/agent_0``;
-    other names unchanged."""
-    match = _GROUPED.match(column)
-    if match is None:
-        return column
-    return f"{match['name']}/{match['kind']}_{match['index']}"
-
-
-def scalars(row: Mapping[str, Any]) -> dict[str, float]:
-    """The finite numbers of a metrics row under their logger names (empty cells, such as the
-    eval return between evaluations, are left out)."""
+def scalars(row: Mapping[str, Any], tags: Mapping[str, str]) -> dict[str, float]:
+    """The finite numbers of a metrics row under their logger names: ``tags`` (column -> tag,
+    ``metrics.logger_tags``) where it names the column, else the column's own name. Empty
+    cells, such as the eval return between evaluations, are left out."""
     out = {}
     for key, value in row.items():
         if key in _INDEX_COLUMNS or isinstance(value, bool | str) or value is None:
             continue
         value = float(value)
         if math.isfinite(value):
-            out[scalar_name(key)] = value
+            out[tags.get(key, key)] = value
     return out
 
 
@@ -75,13 +66,13 @@ class TensorBoardLogger:
         self._root = out / "tensorboard"
         self._writers: dict[int, Any] = {}
 
-    def write(self, rows: Iterable[Mapping[str, Any]]) -> None:
+    def write(self, rows: Iterable[Mapping[str, Any]], tags: Mapping[str, str]) -> None:
         for row in rows:
             seed = int(row["seed"])
             if seed not in self._writers:
                 self._writers[seed] = self._writer_class(str(self._root / f"seed_{seed}"))
             writer, step = self._writers[seed], _step(row)
-            for name, value in scalars(row).items():
+            for name, value in scalars(row, tags).items():
                 writer.add_scalar(name, value, step)
         for writer in self._writers.values():
             writer.flush()
@@ -120,9 +111,9 @@ class WandbLogger:
             )
         return self._runs[seed]
 
-    def write(self, rows: Iterable[Mapping[str, Any]]) -> None:
+    def write(self, rows: Iterable[Mapping[str, Any]], tags: Mapping[str, str]) -> None:
         for row in rows:
-            self._run(int(row["seed"])).log(scalars(row), step=_step(row))
+            self._run(int(row["seed"])).log(scalars(row, tags), step=_step(row))
 
     def close(self) -> None:
         for run in self._runs.values():
@@ -141,10 +132,11 @@ class Loggers:
         if "wandb" in names:
             self._loggers.append(WandbLogger(out, config))
 
-    def write(self, rows: Sequence[Mapping[str, Any]]) -> None:
-        """Log the rows just written to ``metrics.csv``."""
+    def write(self, rows: Sequence[Mapping[str, Any]], tags: Mapping[str, str]) -> None:
+        """Log the rows just written to ``metrics.csv``; ``tags``: column -> logger name
+        (``metrics.logger_tags``)."""
         for logger in self._loggers:
-            logger.write(rows)
+            logger.write(rows, tags)
 
     def close(self) -> None:
         for logger in self._loggers:

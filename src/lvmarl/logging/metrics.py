@@ -10,31 +10,77 @@ import json
 import math
 import os
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Literal, NamedTuple
 
 import numpy as np
 
-# Short column names for the paper's diagnostic; everything else keeps its metric name.
-_RENAMES = {"adv_variance": "adv_var"}
+if TYPE_CHECKING:  # the readers of metrics.csv (lvmarl report) name columns without JAX
+    from lvmarl.algorithms.metrics import UpdateMetrics
+
+# What a vector metric's entries are indexed by (``UpdateMetrics.by_position`` / ``by_agent``).
+Index = Literal["position", "agent"]
+
+# Short column names for the paper's diagnostic; every other metric keeps its name.
+_SHORT_NAMES = {"adv_variance": "adv_var"}
+# What the column of a vector metric's entry adds to its name: ``_pos_k`` or ``_agent_i``.
+_INDEX_SUFFIX: dict[Index, str] = {"position": "pos", "agent": "agent"}
 LEADING_COLUMNS = ("env_steps", "seed", "iteration", "train_return", "eval_return")
 # Placed after the leading columns when the run has them (tasks with wins, such as SMAX).
 OUTCOME_COLUMNS = ("win_rate", "eval_win_rate")
 
 
-def flatten_iteration(metrics: dict[str, np.ndarray], index: int) -> dict[str, float]:
-    """One iteration's metrics (scalars and [N] vectors, already on the host) as flat columns:
-    ``name_pos_k`` for per-position vectors, ``name_agent_i`` for per-agent ones."""
-    row: dict[str, float] = {}
-    for name, values in metrics.items():
-        value = np.asarray(values)[index]
-        if value.ndim == 0:
-            row[name] = value.item()
-            continue
-        base, _, kind = name.rpartition("_")
-        base = _RENAMES.get(base, base)
-        for k, item in enumerate(value.reshape(-1)):
-            row[f"{base}_{kind}_{k}"] = item.item()
-    return row
+class Cell(NamedTuple):
+    """One number of a metrics row: its ``metrics.csv`` column and the name the scalar
+    loggers (TensorBoard, W&B) give it."""
+
+    column: str
+    tag: str
+    value: float | int
+
+
+def column_name(metric: str, by: Index | None = None, index: int = 0) -> str:
+    """The ``metrics.csv`` column of a metric: its own name for a scalar (``by=None``); for
+    entry ``index`` of one by update position ``<name>_pos_<k>``, by agent
+    ``<name>_agent_<i>`` (``adv_variance`` is shortened to ``adv_var``)."""
+    if by is None:
+        return metric
+    return f"{_SHORT_NAMES.get(metric, metric)}_{_INDEX_SUFFIX[by]}_{index}"
+
+
+def logger_tag(metric: str, by: Index | None = None, index: int = 0) -> str:
+    """The scalar loggers' name of the same number: ``<name>/pos_<k>``, ``<name>/agent_<i>``,
+    or the scalar's own name."""
+    if by is None:
+        return metric
+    return f"{_SHORT_NAMES.get(metric, metric)}/{_INDEX_SUFFIX[by]}_{index}"
+
+
+def iteration_cells(metrics: UpdateMetrics, index: int) -> list[Cell]:
+    """Iteration ``index`` of metrics stacked [iterations, ...] (already on the host) as cells:
+    every scalar, and every entry of the vectors by position and by agent."""
+    cells = []
+    groups: tuple[tuple[Index | None, dict[str, Any]], ...] = (
+        (None, metrics.scalars),
+        ("position", metrics.by_position),
+        ("agent", metrics.by_agent),
+    )
+    for by, group in groups:
+        for name, values in group.items():
+            entries = np.asarray(values)[index].reshape(-1)
+            for k, item in enumerate(entries):
+                cells.append(Cell(column_name(name, by, k), logger_tag(name, by, k), item.item()))
+    return cells
+
+
+def flatten_iteration(metrics: UpdateMetrics, index: int) -> dict[str, float | int]:
+    """Iteration ``index`` of metrics stacked [iterations, ...] as one row of ``metrics.csv``
+    columns (``column_name``)."""
+    return {cell.column: cell.value for cell in iteration_cells(metrics, index)}
+
+
+def logger_tags(metrics: UpdateMetrics) -> dict[str, str]:
+    """Every metrics column of ``metrics`` (stacked [iterations, ...]) -> its logger tag."""
+    return {cell.column: cell.tag for cell in iteration_cells(metrics, 0)}
 
 
 class MetricsWriter:

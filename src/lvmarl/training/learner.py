@@ -22,6 +22,7 @@ import numpy as np
 from lvmarl.algorithms import value_norm
 from lvmarl.algorithms.critic import CriticBatch, normalized_targets, value_loss
 from lvmarl.algorithms.gae import gae
+from lvmarl.algorithms.metrics import UpdateMetrics
 from lvmarl.algorithms.minibatches import run_epochs
 from lvmarl.algorithms.ppo import apply_updates, make_optimizer, make_ppo_step
 from lvmarl.algorithms.types import ActorBatch, Chunks, masked_mean, normalize_advantages
@@ -42,9 +43,6 @@ from lvmarl.training.rollout import (
 )
 from lvmarl.training.schemes import make_actor_scheme
 from lvmarl.training.state import LearnerState, RolloutState
-
-# Metrics reported per update position (the paper's diagnostics) rather than per agent.
-AGENT_METRICS = ("policy_loss", "entropy", "clip_fraction", "approx_kl", "grad_norm")
 
 
 def _item_major(x: jax.Array) -> jax.Array:
@@ -551,7 +549,8 @@ class Learner:
         """One iteration's learning from one seed's trajectory [T, E, ...]: values and GAE,
         every actor (by the algorithm's scheme), then the critics.
 
-        Returns the new state and the metrics: scalars or [N] (by position or by agent).
+        Returns the new state and the ``UpdateMetrics``: the scheme's by position and by agent,
+        and the iteration's scalars (returns, episodes, the critic's loss, ...).
         """
         c = self.config
         tr = trajectory
@@ -578,8 +577,7 @@ class Learner:
         env_steps = state.env_steps + tr.reward.size
         done = (tr.terminated | tr.truncated).astype(jnp.float32)
         episodes = done.sum()
-        metrics = self._iteration_metrics(actor_metrics)
-        metrics.update(
+        scalars = dict(
             train_return=jnp.where(
                 episodes > 0, (tr.episode_return * done).sum() / jnp.maximum(episodes, 1), jnp.nan
             ),
@@ -589,7 +587,8 @@ class Learner:
             env_steps=env_steps,
         )
         if self.reports_outcomes:
-            metrics.update(_outcome_metrics(tr.outcome, done))
+            scalars.update(_outcome_metrics(tr.outcome, done))
+        metrics = UpdateMetrics(scalars, actor_metrics.by_position, actor_metrics.by_agent)
         new_state = state.replace(
             actor_params=actor_params,
             actor_opt_state=actor_opt,
@@ -607,18 +606,6 @@ class Learner:
         rollout_state, trajectory = self.rollout(state, rollout_state)
         state, metrics = self.update(state, trajectory)
         return state, rollout_state, metrics
-
-    def _iteration_metrics(self, actor_metrics: dict[str, jax.Array]) -> dict[str, jax.Array]:
-        """Position-indexed metrics stay by position; per-agent ones are scattered by agent id."""
-        agent = actor_metrics.pop("agent")
-        out = {}
-        for name, value in actor_metrics.items():
-            if name in AGENT_METRICS:
-                out[f"{name}_agent"] = jnp.zeros_like(value).at[agent].set(value)
-            else:
-                out[f"{name}_pos"] = value
-        out["order_pos"] = agent
-        return out
 
     # -- compiled entry points (mapped over seeds) -----------------------------------------
 

@@ -33,11 +33,19 @@ import numpy as np
 from tqdm import tqdm
 
 from lvmarl import __version__
+from lvmarl.algorithms.metrics import UpdateMetrics
 from lvmarl.config import ConfigError, build, load_yaml, save_yaml, to_dict
 from lvmarl.envs import Task, make
 from lvmarl.envs.host import is_host
 from lvmarl.logging.loggers import Loggers
-from lvmarl.logging.metrics import MetricsWriter, flatten_iteration, metrics_prefix_ok, write_json
+from lvmarl.logging.metrics import (
+    MetricsWriter,
+    column_name,
+    flatten_iteration,
+    logger_tags,
+    metrics_prefix_ok,
+    write_json,
+)
 from lvmarl.logging.progress import Progress
 from lvmarl.training import compile_cache, program_store
 from lvmarl.training.checkpoint import CheckpointError, Checkpoints, config_digest
@@ -45,9 +53,9 @@ from lvmarl.training.config import TrainConfig, make_config, task_options, with_
 from lvmarl.training.host import HostEvaluator, HostRollout
 from lvmarl.training.learner import Learner, eval_outcome_metrics
 
-# Metrics whose non-finite value stops a seed: losses and gradient norms (by name prefix), in
-# the order a message names them when several turn non-finite in the same iteration.
-CHECKED_METRICS = ("policy_loss", "grad_norm", "critic_loss")
+# Metrics whose non-finite value stops a seed: losses and gradient norms (by agent, or a scalar),
+# in the order a message names them when several turn non-finite in the same iteration.
+CHECKED_METRICS = (("policy_loss", "agent"), ("grad_norm", "agent"), ("critic_loss", None))
 EVAL_KEY_OFFSET = 1_000_003
 
 
@@ -170,7 +178,7 @@ class JaxBackend:
     def finite(self) -> np.ndarray:
         return _seed_finite(self.states)
 
-    def run(self, iterations: int) -> dict[str, np.ndarray]:
+    def run(self, iterations: int) -> UpdateMetrics:
         self.states, self.rollouts, metrics = self.compiled[iterations](self.states, self.rollouts)
         return jax.device_get(metrics)
 
@@ -226,7 +234,7 @@ class HostBackend:
     def finite(self) -> np.ndarray:
         return _seed_finite(self.states)
 
-    def run(self, iterations: int) -> dict[str, np.ndarray]:
+    def run(self, iterations: int) -> UpdateMetrics:
         metrics = []
         for _ in range(iterations):
             trajectory = self.rollout.collect(self.states.actor_params)
@@ -435,26 +443,27 @@ class _Book:
         return mask
 
 
-def _first_nonfinite(metrics: dict[str, np.ndarray], s: int) -> tuple[int, str, float] | None:
+def _first_nonfinite(metrics: UpdateMetrics, s: int) -> tuple[int, str, float] | None:
     """(index in the chunk, column name, value) of seed ``s``'s first non-finite checked
-    metric, or None."""
+    metric, or None. metrics: [S, iterations, ...]."""
     found = None
-    for prefix in CHECKED_METRICS:
-        for name in sorted(k for k in metrics if k.startswith(prefix)):
-            values = np.asarray(metrics[name][s])
-            flat = values.reshape(values.shape[0], -1)
-            bad = np.argwhere(~np.isfinite(flat))
-            if len(bad) == 0:
-                continue
-            i, k = (int(v) for v in bad[0])
-            column = name if values.ndim == 1 else f"{name}_{k}"
-            if found is None or i < found[0]:
-                found = (i, column, float(flat[i, k]))
+    for name, by in CHECKED_METRICS:
+        group = metrics.scalars if by is None else metrics.by_agent
+        if name not in group:
+            continue
+        values = np.asarray(group[name][s])
+        flat = values.reshape(values.shape[0], -1)
+        bad = np.argwhere(~np.isfinite(flat))
+        if len(bad) == 0:
+            continue
+        i, k = (int(v) for v in bad[0])
+        if found is None or i < found[0]:
+            found = (i, column_name(name, by, k), float(flat[i, k]))
     return found
 
 
 def _check_seeds(
-    metrics: dict[str, np.ndarray],
+    metrics: UpdateMetrics,
     finite: np.ndarray,
     book: _Book,
     seeds: list[int],
@@ -563,7 +572,7 @@ def train(
 
 
 def _latest_win_rate(
-    metrics: dict[str, np.ndarray],
+    metrics: UpdateMetrics,
     eval_extras: Mapping[str, list[float | None]],
     running: np.ndarray,
 ) -> float | None:
@@ -572,8 +581,8 @@ def _latest_win_rate(
     if "eval_win_rate" in eval_extras:
         shown = [v for v in eval_extras["eval_win_rate"] if v is not None]
         return float(np.mean(shown)) if shown else None
-    if "win_rate" in metrics:
-        latest = np.asarray(metrics["win_rate"])[running, -1]
+    if "win_rate" in metrics.scalars:
+        latest = np.asarray(metrics.scalars["win_rate"])[running, -1]
         latest = latest[np.isfinite(latest)]  # NaN: no episode ended in that iteration
         return float(latest.mean()) if latest.size else None
     return None
@@ -728,7 +737,7 @@ def _train_loop(
             for s_index, seed in enumerate(seeds):
                 if stopped[s_index]:
                     continue
-                seed_metrics = {k: v[s_index] for k, v in metrics.items()}
+                seed_metrics = jax.tree.map(lambda v, s=s_index: v[s], metrics)
                 for i in range(size):
                     row = flatten_iteration(seed_metrics, i)
                     row["seed"] = seed
@@ -739,9 +748,11 @@ def _train_loop(
                         row[name] = values[s_index] if evaluated and last else ""
                     rows.append(row)
             writer.write(rows)
-            loggers.write(rows)
+            # the columns are the same for every seed: seed 0's name them
+            loggers.write(rows, logger_tags(jax.tree.map(lambda v: v[0], metrics)))
             running = ~stopped
-            latest = metrics["train_return"][running, -1] if running.any() else np.array([np.nan])
+            train_return = metrics.scalars["train_return"]
+            latest = train_return[running, -1] if running.any() else np.array([np.nan])
             latest = float(np.nanmean(latest)) if np.isfinite(latest).any() else math.nan
             shown = [r for r in book.eval_return if r is not None]
             progress.update(

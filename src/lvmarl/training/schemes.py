@@ -13,7 +13,10 @@ agents. Each scheme owns the loops over epochs × minibatches × agents.
   agent's weight formed from the other agents' current ratios inside the step.
 
 ``scheme_for`` names the scheme of an ``AlgorithmSpec`` (or refuses one none implements) and
-``make_actor_scheme`` binds it into one function of the iteration's data.
+``make_actor_scheme`` binds it into one function of the iteration's data. Every scheme reports
+``UpdateMetrics`` (``lvmarl.algorithms.metrics``): the schemes with an update order (sequential,
+interleaved, and simultaneous in the order 0..N−1) by position and by agent, CoPPO's by agent
+only; the simultaneous schemes have no previous agents' weight, so no weight or factor metrics.
 """
 
 from __future__ import annotations
@@ -25,7 +28,8 @@ from typing import Any, Literal
 import jax
 import jax.numpy as jnp
 
-from lvmarl.algorithms.minibatches import minibatch_mean, run_epochs
+from lvmarl.algorithms.metrics import UpdateMetrics, by_order, reduce_updates
+from lvmarl.algorithms.minibatches import run_epochs
 from lvmarl.algorithms.registry import AlgorithmSpec, WeightKind
 from lvmarl.algorithms.types import (
     ActorBatch,
@@ -41,7 +45,7 @@ SchemeName = Literal["sequential", "interleaved", "simultaneous", "coordinated"]
 
 # (params, opt_state, data [N, B], order [N], key, learning_rate) -> (params, opt_state, metrics)
 ActorScheme = Callable[
-    [Any, Any, ActorBatch, jax.Array, jax.Array, jax.Array], tuple[Any, Any, dict[str, jax.Array]]
+    [Any, Any, ActorBatch, jax.Array, jax.Array, jax.Array], tuple[Any, Any, UpdateMetrics]
 ]
 
 
@@ -144,8 +148,8 @@ def train_passes(
     learning_rate: jax.Array,
 ) -> tuple[Any, Any, dict[str, jax.Array]]:
     """All of ``step``'s passes over one set of samples: ``step.epochs`` epochs of
-    ``step.num_minibatches`` shuffled minibatches, one ``step.update`` each; metrics averaged
-    over the epoch×minibatch updates. batch: [B, ...]; weight: [B]."""
+    ``step.num_minibatches`` shuffled minibatches, one ``step.update`` each; metrics reduced
+    over the epoch×minibatch updates (``reduce_updates``). batch: [B, ...]; weight: [B]."""
 
     def one_minibatch(carry, minibatch):
         params, opt_state = carry
@@ -156,7 +160,7 @@ def train_passes(
     (params, opt_state), metrics = run_epochs(
         one_minibatch, (params, opt_state), (batch, weight), key, step.epochs, step.num_minibatches
     )
-    return params, opt_state, minibatch_mean(metrics)
+    return params, opt_state, reduce_updates(metrics)
 
 
 def _factor_metrics(weight, factor, active) -> dict[str, jax.Array]:
@@ -181,14 +185,14 @@ def sequential_update(
     *,
     thresholds: Sequence[float] | jax.Array | None = None,
     normalize: bool = True,
-) -> tuple[Any, Any, dict[str, jax.Array]]:
+) -> tuple[Any, Any, UpdateMetrics]:
     """Train the agents one after another in ``order``, each for all of its step's passes.
 
     params, opt_state: stacked on a leading agent axis [N, ...]. data: ActorBatch with leading
     [N, B] (raw advantages; each agent normalizes its own over its active samples, unless
     ``normalize`` is False: already normalized). order: [N] agent ids. thresholds: [N] c of
-    min(M, c) by position (default 1). Returns metrics with a leading [N] axis indexed by
-    *position* in the order.
+    min(M, c) by position (default 1). Metrics: by position in the order, and by agent
+    (``by_order``).
     """
     num_agents = data.advantage.shape[0]
 
@@ -209,7 +213,7 @@ def sequential_update(
             learning_rate,
         )
         new_log_prob = apply(agent_params, batch.obs, batch.action_mask).log_prob(batch.actions)
-        metrics.update(agent=agent, **_factor_metrics(weight, factor, batch.active))
+        metrics.update(_factor_metrics(weight, factor, batch.active))
         # The stored factor stays unclipped; only the loss sees min(M, c).
         factor = factor * jnp.exp(new_log_prob - batch.old_log_prob)
         params = _put(params, agent, agent_params)
@@ -221,7 +225,7 @@ def sequential_update(
     init = (params, opt_state, jnp.ones(data.advantage.shape[1:], jnp.float32))
     inputs = (order, keys, _thresholds(thresholds, num_agents))
     (params, opt_state, _), metrics = jax.lax.scan(update_position, init, inputs)
-    return params, opt_state, metrics
+    return params, opt_state, by_order(metrics, order)
 
 
 def interleaved_update(
@@ -237,7 +241,7 @@ def interleaved_update(
     *,
     thresholds: Sequence[float] | jax.Array | None = None,
     normalize: bool = True,
-) -> tuple[Any, Any, dict[str, jax.Array]]:
+) -> tuple[Any, Any, UpdateMetrics]:
     """The sequential update of one shared actor, agent cycles interleaved with the epochs
     (docs/algorithms.md, "The factor in the interleaved scheme").
 
@@ -250,9 +254,10 @@ def interleaved_update(
     position always has weight 1, and with one agent this is plain PPO.
 
     params, opt_state: a leading axis of size 1. data: [N, B] (raw advantages, normalized per
-    agent unless ``normalize`` is False: already normalized). Metrics: [N] by position, averaged
-    over the epoch×minibatch updates (``*_max``: the largest over them). With one epoch and one
-    minibatch (the TRPO step) every agent gets one step on all its samples, in order.
+    agent unless ``normalize`` is False: already normalized). Metrics: by position and by agent
+    (``by_order``), reduced over the epoch×minibatch updates (``reduce_updates``: the maxima
+    stay maxima). With one epoch and one minibatch (the TRPO step) every agent gets one step on
+    all its samples, in order.
     """
     num_agents, batch_size = data.advantage.shape[:2]
     if normalize:
@@ -294,26 +299,10 @@ def interleaved_update(
         one_epoch, (_take(params, 0), _take(opt_state, 0)), jax.random.split(key, step.epochs)
     )
     # [epochs, minibatches, N, ...] -> [N, ...]
-    metrics = {
-        name: (value.max((0, 1)) if name.endswith("_max") else value.mean((0, 1)))
-        for name, value in metrics.items()
-    }
-    metrics["agent"] = order
+    metrics = reduce_updates(metrics)
     params = jax.tree.map(lambda x: x[None], shared_params)
     opt_state = jax.tree.map(lambda x: x[None], shared_opt)
-    return params, opt_state, metrics
-
-
-def _unit_factor_metrics(metrics: dict[str, jax.Array], num_agents: int) -> dict[str, jax.Array]:
-    ones = jnp.ones((num_agents,), jnp.float32)
-    metrics.update(
-        agent=jnp.arange(num_agents),
-        weight_mean=ones,
-        weight_max=ones,
-        factor_mean=ones,
-        factor_max=ones,
-    )
-    return metrics
+    return params, opt_state, by_order(metrics, order)
 
 
 def simultaneous_update(
@@ -326,13 +315,16 @@ def simultaneous_update(
     key: jax.Array,
     learning_rate: jax.Array,
     normalize: bool = True,
-) -> tuple[Any, Any, dict[str, jax.Array]]:
+) -> tuple[Any, Any, UpdateMetrics]:
     """Every agent's step with weight 1 on the same rollout.
 
     shared: params/opt_state have a leading axis of size 1 and train on all agents' samples
     pooled; otherwise a leading [N] axis, one independent step per agent, ``agent_batch`` agents
     side by side (``batching.map_leading``). Each agent's advantages are normalized over its
-    active samples unless ``normalize`` is False (already normalized). Metrics: [N] by agent.
+    active samples unless ``normalize`` is False (already normalized). Metrics: those of the
+    step, filed as a sequential update in the order 0..N−1 (``by_order``: position k is agent k);
+    a shared set's metrics are the pooled ones, repeated for every agent. No weight or factor
+    metrics: there is no previous agent.
     """
     num_agents = data.advantage.shape[0]
     if normalize:
@@ -354,7 +346,7 @@ def simultaneous_update(
             (params, opt_state, data, weight, keys),
             agent_batch,
         )
-    return params, opt_state, _unit_factor_metrics(metrics, num_agents)
+    return params, opt_state, by_order(metrics, jnp.arange(num_agents))
 
 
 def coordinated_update(
@@ -365,16 +357,16 @@ def coordinated_update(
     key: jax.Array,
     learning_rate: jax.Array,
     normalize: bool = True,
-) -> tuple[Any, Any, dict[str, jax.Array]]:
+) -> tuple[Any, Any, UpdateMetrics]:
     """CoPPO: ``step.epochs`` epochs of ``step.num_minibatches`` minibatches of *joint* samples
     (the same sample indices for every agent), one joint ``step.update`` of all parameter sets
     each; the step forms every agent's weight from the other agents' current ratios.
 
     params, opt_state: [P, ...] (1 shared or N); data: [N, B] (advantages normalized per agent
-    unless ``normalize`` is False: already normalized). Metrics: [N] by agent, averaged over the
-    epoch×minibatch updates.
+    unless ``normalize`` is False: already normalized). Metrics: all by agent (every agent
+    moves at once: there are no update positions), reduced over the epoch×minibatch updates
+    (``reduce_updates``).
     """
-    num_agents = data.advantage.shape[0]
     if normalize:
         data = data._replace(advantage=jax.vmap(normalize_advantages)(data.advantage, data.active))
     # run_epochs shuffles along the leading axis: samples first, agents second
@@ -390,9 +382,4 @@ def coordinated_update(
     (params, opt_state), metrics = run_epochs(
         one_minibatch, (params, opt_state), samples_first, key, step.epochs, step.num_minibatches
     )
-    metrics = {
-        name: (value.max((0, 1)) if name.endswith("_max") else value.mean((0, 1)))
-        for name, value in metrics.items()
-    }
-    metrics["agent"] = jnp.arange(num_agents)
-    return params, opt_state, metrics
+    return params, opt_state, UpdateMetrics({}, {}, reduce_updates(metrics))
