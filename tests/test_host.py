@@ -107,6 +107,7 @@ def test_vector_equals_stepping_by_hand(workers):
     actions = rng.uniform(-1, 1, size=(8, 3, 2, 1)).astype(np.float32)
     actions[2, 1, 0, 0] = 0.95  # env 1 terminates at step 2
     expected = by_hand(seeds, actions)
+    episode_ends = []  # (step, env, terminated) of every episode end the vector reported
     with HostVector([counting_env] * 3, workers=workers) as vector:
         obs = vector.reset(seeds)
         for t, step_actions in enumerate(actions):
@@ -124,8 +125,12 @@ def test_vector_equals_stepping_by_hand(workers):
                 assert bool(result.truncated[e]) == trunc
                 if term or trunc:
                     assert result.episode_return[e] == np.float32(ended)
+                if result.terminated[e] or result.truncated[e]:
+                    episode_ends.append((t, e, bool(result.terminated[e])))
             obs = result.observation
-    assert any(expected[2][1][4] for _ in [0])  # the forced termination happened
+    # the forced termination reached the vector's output, and so did the time limit (3 steps)
+    assert (2, 1, True) in episode_ends
+    assert any(not terminated for _, _, terminated in episode_ends)
 
 
 def test_update_is_the_same_for_jax_and_host_trajectories():

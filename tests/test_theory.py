@@ -7,6 +7,7 @@ from lvmarl import config
 from lvmarl.theory import algorithm1, games, prop1
 from lvmarl.theory.commands import (
     DEFAULT_BETA,
+    PROP1_MAX_AGENTS,
     ConvergeConfig,
     Prop1Config,
     run_converge,
@@ -229,12 +230,42 @@ def test_validate_rejects(cls, changes, key):
         cls(**changes).validate()
 
 
+@pytest.mark.parametrize(
+    "cls, key, inside, outside",
+    [
+        (Prop1Config, "agents", 2, 0),
+        (Prop1Config, "agents", PROP1_MAX_AGENTS, PROP1_MAX_AGENTS + 2),
+        (Prop1Config, "samples", 2, 1),
+        (Prop1Config, "seed", 0, -1),
+        (ConvergeConfig, "K", (1,), (0,)),
+        (ConvergeConfig, "seed", 0, -1),
+        (ConvergeConfig, "game_seed", 0, -1),
+    ],
+)
+def test_validate_accepts_each_range_up_to_its_edge(cls, key, inside, outside):
+    """The last valid value of a bounded key passes and the next one is refused, naming it."""
+    cls(**{key: inside}).validate()
+    with pytest.raises(ValueError, match=key):
+        cls(**{key: outside}).validate()
+
+
 def test_validate_accepts_defaults():
+    """The defaults pass, and each game's config builds that game with the factory's own
+    agent count and the per-game step constant; an explicit agents and beta are the ones used."""
     Prop1Config().validate()
-    ConvergeConfig().validate()
     for name in games.GAMES:
-        ConvergeConfig(game=name).validate()
-    ConvergeConfig(game="random_common_payoff", agents=4, beta=0.2).validate()
+        cfg = ConvergeConfig(game=name)
+        cfg.validate()
+        assert "agents" not in cfg.game_kwargs()
+        assert cfg.resolved_beta() == DEFAULT_BETA[name]
+    cfg = ConvergeConfig(game="random_common_payoff", agents=4, beta=0.2)
+    cfg.validate()
+    assert games.make_game(cfg.game, **cfg.game_kwargs()).n_agents == 4
+    assert cfg.resolved_beta() == 0.2
+    # majority: 2 actions, so at most 16 agents within MAX_JOINT_ACTIONS = 2^16 joint actions
+    ConvergeConfig(game="majority", agents=16).validate()
+    with pytest.raises(ValueError, match="agents"):
+        ConvergeConfig(game="majority", agents=18).validate()
 
 
 def test_configs_build_from_key_value_strings():
