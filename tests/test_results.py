@@ -69,7 +69,9 @@ def test_a_panel_reduces_to_every_evaluation_and_the_extremes_of_each_diagnostic
     assert data.final(run, "final_eval_return").tolist() == [3.0, 13.0]
     steps, values = data.curve(run, "eval_return")[1]
     assert steps.tolist() == [0.0, 200.0, 400.0] and values.tolist() == [1.0, 11.0, 13.0]
-    assert data.statistics(run, "max_adv_var_pos_") == [f"max_adv_var_pos_{k}" for k in range(3)]
+    assert data.by_position(run, "max", "adv_variance") == [
+        f"max_adv_var_pos_{k}" for k in range(3)
+    ]
     # written and read back, the tables are the same
     results_data.write_panel(tmp_path / "data", data)
     again = results_data.read_panel(tmp_path / "data")

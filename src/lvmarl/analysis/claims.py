@@ -149,7 +149,7 @@ def overlaps(a: tuple[float, float], b: tuple[float, float]) -> bool:
 
 def position_maxima(data: PanelData, run: str) -> np.ndarray:
     """[seeds, positions]: each position's maximum weighted-advantage variance over training."""
-    names = data.statistics(run, "max_adv_var_pos_")
+    names = data.by_position(run, "max", "adv_variance")
     return np.stack([data.final(run, n) for n in names], axis=1) if names else np.zeros((0, 0))
 
 
@@ -407,7 +407,7 @@ def judge_unstable(source: Source) -> Callable[[Evidence], Finding]:
             return Finding(NOT_RUN, "its runs have not been trained yet")
         rows, checks = [], []
         for label, run in (("happo", happo), ("clip_happo", clip)):
-            names = data.statistics(run, "max_factor_max_pos_")
+            names = data.by_position(run, "max", "factor_max")
             factor = np.stack([data.final(run, n) for n in names], 1).max(axis=1)
             rows.append((label, iqm_text(position_maxima(data, run)[:, -1]), iqm_text(factor),
                          iqm_text(final_metric(data, run)[1])))  # fmt: skip

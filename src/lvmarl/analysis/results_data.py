@@ -33,14 +33,15 @@ import numpy as np
 
 from lvmarl.analysis.runs import Run, find_runs, read_run
 from lvmarl.analysis.stats import tail_mean
+from lvmarl.logging.metrics import column_name
 
 # The config keys that tell the runs of a claim apart; every run records each of them.
 RUN_KEYS = ("algo", "env", "n_envs", "fixed_order", "share_actor", "total_steps", "seeds")
 # Evaluation columns (every logged value is kept) and per-iteration diagnostics (thinned).
 EVAL_METRICS = ("eval_return", "eval_win_rate")
 DIAGNOSTICS = ("train_return",)
-# Per-position diagnostics of the sequential schemes: columns <prefix><k>, k the update position.
-POSITION_PREFIXES = ("adv_var_pos_", "factor_max_pos_", "weight_max_pos_")
+# Diagnostics by update position (the sequential schemes'; column_name names their columns).
+POSITION_METRICS = ("adv_variance", "factor_max", "weight_max")
 CURVE_POINTS = 40
 
 
@@ -62,11 +63,11 @@ class PanelData:
         rows = [r for r in self.finals if r["run"] == run and r["statistic"] == statistic]
         return np.array([r["value"] for r in sorted(rows, key=lambda r: r["seed"])], float)
 
-    def statistics(self, run: str, prefix: str) -> list[str]:
-        """The statistics of ``run`` named ``prefix<k>``, by k."""
+    def by_position(self, run: str, kind: str, metric: str) -> list[str]:
+        """The statistics ``kind`` (max, tail) of ``metric`` at each update position of
+        ``run``, position 0 first (empty when the run has no positions)."""
         found = {r["statistic"] for r in self.finals if r["run"] == run}
-        ks = sorted(int(s[len(prefix) :]) for s in found if s.startswith(prefix))
-        return [f"{prefix}{k}" for k in ks if f"{prefix}{k}" in found]
+        return [f"{kind}_{c}" for c in _positions(found, metric, prefix=f"{kind}_")]
 
     def curve(self, run: str, metric: str) -> dict[int, tuple[np.ndarray, np.ndarray]]:
         """Per seed of ``run``: (env_steps, values) of ``metric``, by step."""
@@ -127,7 +128,7 @@ def reduce_run(run: Run, name: str) -> tuple[list[dict], list[dict]]:
     """Curves and finals rows of one run (``name``: its id in the panel's tables)."""
     curves, finals = [], []
     for sample in run.samples:
-        positions = [c for p in POSITION_PREFIXES for c in _by_position(sample.columns, p)]
+        positions = [c for m in POSITION_METRICS for c in _positions(sample.columns, m)]
 
         def add(metric: str, xs: np.ndarray, ys: np.ndarray, sample=sample) -> None:
             for x, y in zip(xs, ys, strict=True):
@@ -155,14 +156,13 @@ def reduce_run(run: Run, name: str) -> tuple[list[dict], list[dict]]:
     return curves, finals
 
 
-def _by_position(columns: Iterable[str], prefix: str) -> list[str]:
-    """The columns ``<prefix><k>``, by k."""
-    found = {
-        int(c[len(prefix) :]): c
-        for c in columns
-        if c.startswith(prefix) and c[len(prefix) :].isdigit()
-    }
-    return [found[k] for k in sorted(found)]
+def _positions(names: Iterable[str], metric: str, prefix: str = "") -> list[str]:
+    """The columns of ``metric`` at positions 0, 1, ... present in ``names`` (each behind
+    ``prefix``), up to the first missing one."""
+    names, columns = set(names), []
+    while prefix + (column := column_name(metric, "position", len(columns))) in names:
+        columns.append(column)
+    return columns
 
 
 def _final(run: str, seed: int, statistic: str, value: float) -> dict[str, Any]:

@@ -207,8 +207,8 @@ def _draw_variance(claim: Claim, evidence: Evidence, fig) -> None:
             middle = maxima.mean(axis=0)
             top.errorbar(positions, middle, yerr=[middle - maxima.min(0), maxima.max(0) - middle],
                          marker="o", ms=3, capsize=2, label=algo, color=COLOURS[algo])  # fmt: skip
-            last = data.statistics(run, "max_adv_var_pos_")[-1].removeprefix("max_")
-            factor = data.statistics(run, "max_factor_max_pos_")[-1].removeprefix("max_")
+            last = data.by_position(run, "max", "adv_variance")[-1].removeprefix("max_")
+            factor = data.by_position(run, "max", "factor_max")[-1].removeprefix("max_")
             _seed_band(bottom, data.curve(run, last), f"{algo} variance, last position",
                        color=COLOURS[algo])  # fmt: skip
             _seed_band(bottom, data.curve(run, factor), f"{algo} factor_max, last position",
