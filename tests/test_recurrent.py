@@ -235,9 +235,10 @@ def test_chunk_length_must_divide_rollout_len():
     assert make_config(dict(TINY, recurrent=False, chunk_length=5)).chunk_length == 5
 
 
-def test_recurrent_needs_a_jax_task():
-    with pytest.raises(ConfigError, match="recurrent=true needs a JAX task"):
-        make_config(dict(TINY, env="mamujoco/Walker2d-3x2", total_steps=10_000))
+def test_recurrent_networks_build_on_host_tasks():
+    """Host tasks train recurrent networks too (tests/test_host_recurrent.py)."""
+    learner = learner_for(algo="happo", env="mamujoco/Walker2d-3x2", total_steps=10_000)
+    assert learner.recurrent and learner.actor.recurrent and learner.critic.recurrent
 
 
 def test_smax_presets_set_recurrent_where_the_paper_did():

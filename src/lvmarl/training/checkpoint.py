@@ -7,7 +7,16 @@ A checkpoint is one orbax step folder ``checkpoints/<iteration>/`` with two item
   keys), written by orbax's standard pytree handler;
 - ``meta``: a JSON document: the format name and version, the digest of the configuration it
   belongs to, a SHA-256 checksum of the state's contents, and the loop's bookkeeping (iteration,
-  evaluation history, seed status, how many bytes of ``metrics.csv`` it covers...).
+  evaluation history, seed status, how many bytes of ``metrics.csv`` it covers...);
+- for a host task whose environments could be saved, ``environments``: a flat dictionary of
+  arrays (``HostRollout.save_environments``), its layout and checksum in the meta's ``items``.
+
+Format versions: 1 has ``state`` and ``meta``. 2 is a host task's checkpoint: the rollout part
+of the state has the recurrent networks' hidden states (a recurrent run), the meta's
+``environments`` says whether the environments were saved, and the ``environments`` item holds
+them where they were. A JAX task's checkpoint has nothing of version 2 and is still written as
+version 1, so that a version of lvmarl that reads only version 1 reads it. A version-1 host
+checkpoint resumes with fresh episodes, as it always did.
 
 orbax writes a step into a temporary folder and renames it when complete, so a crash during a
 write leaves the previous checkpoints whole (the temporary folder is removed the next time the
@@ -20,6 +29,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -30,7 +40,9 @@ from lvmarl import __version__
 from lvmarl.config import ConfigError, to_dict
 
 FORMAT = "lvmarl-checkpoint"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+# the versions this lvmarl reads
+READ_VERSIONS = (1, 2)
 CHECKPOINT_DIR = "checkpoints"
 # Keys that change neither the numbers nor the state's layout: a run keeps its checkpoints when
 # it is resumed from another folder name or without the progress bar.
@@ -125,23 +137,48 @@ class Checkpoints:
     def path(self, step: int) -> Path:
         return self.directory / str(step)
 
-    def save(self, step: int, tree: Any, meta: dict[str, Any]) -> Path:
-        """Write checkpoint ``step`` (complete, or not at all); returns its folder."""
+    def save(
+        self,
+        step: int,
+        tree: Any,
+        meta: dict[str, Any],
+        items: Mapping[str, Mapping[str, np.ndarray]] | None = None,
+        version: int = FORMAT_VERSION,
+    ) -> Path:
+        """Write checkpoint ``step`` (complete, or not at all); returns its folder.
+
+        items: further items, each a flat dictionary of arrays whose layout (shapes, dtypes) and
+        checksum the meta records (``restore_item`` reads one back); version: the format
+        version the checkpoint is written as (see the module docstring).
+        """
         ocp = self._ocp
         tree = jax.device_get(tree)
+        items = {
+            name: {k: np.asarray(v) for k, v in item.items()}
+            for name, item in (items or {}).items()
+        }
         meta = dict(
             meta,
             format=FORMAT,
-            format_version=FORMAT_VERSION,
+            format_version=version,
             lvmarl_version=__version__,
             iteration=step,
             state_sha256=tree_digest(tree),
         )
+        if items:
+            meta["items"] = {
+                name: {
+                    "layout": {k: [list(v.shape), v.dtype.str] for k, v in item.items()},
+                    "sha256": tree_digest(item),
+                }
+                for name, item in items.items()
+            }
+        saved = {name: ocp.args.StandardSave(item) for name, item in items.items()}
         with _Quiet():
             self._manager.save(
                 step,
                 args=ocp.args.Composite(
-                    state=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(meta)
+                    state=ocp.args.StandardSave(tree), meta=ocp.args.JsonSave(meta), **saved
                 ),
                 force=True,
             )
@@ -170,10 +207,10 @@ class Checkpoints:
         if not isinstance(meta, dict) or meta.get("format") != FORMAT:
             raise CheckpointError(f"{str(where)!r} is not an lvmarl checkpoint")
         version = meta.get("format_version")
-        if version != FORMAT_VERSION:
+        if version not in READ_VERSIONS:
             raise CheckpointError(
                 f"checkpoint {str(where)!r} has format version {version!r}; this lvmarl "
-                f"({__version__}) reads version {FORMAT_VERSION}"
+                f"({__version__}) reads version {' or '.join(map(str, READ_VERSIONS))}"
             )
         if digest is not None and meta.get("config_digest") != digest:
             raise CheckpointError(
@@ -207,6 +244,35 @@ class Checkpoints:
                 f"checkpoint {str(where)!r} is corrupted: its checksum does not match its contents"
             )
         return state, meta
+
+    def restore_item(self, step: int, name: str, meta: dict[str, Any]) -> dict[str, np.ndarray]:
+        """The item ``name`` of checkpoint ``step`` (``save``'s ``items``) as NumPy arrays, after
+        checking its checksum; ``meta``: the checkpoint's (``read_meta``)."""
+        where = self.path(step)
+        record = meta.get("items", {}).get(name)
+        if not isinstance(record, dict):
+            raise CheckpointError(f"checkpoint {str(where)!r} has no {name!r}")
+        try:
+            target = {
+                k: jax.ShapeDtypeStruct(tuple(shape), np.dtype(dtype))
+                for k, (shape, dtype) in record["layout"].items()
+            }
+            with _Quiet():
+                restored = self._manager.restore(
+                    step,
+                    args=self._ocp.args.Composite(**{name: self._ocp.args.StandardRestore(target)}),
+                )
+            item = {k: np.asarray(v) for k, v in restored[name].items()}
+        except Exception as error:
+            raise CheckpointError(
+                f"checkpoint {str(where)!r} cannot be read ({_first_line(error)})"
+            ) from None
+        if set(item) != set(target) or tree_digest(item) != record.get("sha256"):
+            raise CheckpointError(
+                f"checkpoint {str(where)!r} is corrupted: the checksum of its {name!r} does "
+                "not match its contents"
+            )
+        return item
 
     def close(self) -> None:
         if self._manager is not None:

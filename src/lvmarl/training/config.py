@@ -59,7 +59,7 @@ class TrainConfig:
     recurrent: bool = field(
         False,
         "a GRU (of the last hidden width) after the MLP of actors and critics, trained on "
-        "chunks of chunk_length steps (JAX tasks)",
+        "chunks of chunk_length steps",
     )
     chunk_length: int = field(
         10, "steps per training chunk of recurrent networks; must divide rollout_len", min=1
@@ -289,10 +289,6 @@ def make_config_and_task(
         raise
     except ValueError as error:  # a bad task option, such as env=majority/3
         raise ConfigError(str(error)) from None
-    from lvmarl.envs.host import is_host
-
-    if config.recurrent and is_host(task):
-        raise ConfigError(f"recurrent=true needs a JAX task; env {config.env} is a host task")
     return with_task(config, task), task
 
 

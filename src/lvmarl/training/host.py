@@ -3,9 +3,14 @@ compiled policy, transitions written into preallocated arrays.
 
 ``HostRollout.collect`` produces exactly the ``Transition`` a JAX task's compiled rollout
 produces (leading axes [S, T, E]), so the same compiled ``Learner.update_seeds`` trains on it.
-Seed s owns environments s·E … s·E+E−1, reset with seeds ``env_seed(s, e)``; a run resumed at
-iteration k re-creates them and resets them with ``env_seed(s, e, k)`` (host environments'
-states are not checkpointed, so a resumed run is not bit-identical to an uninterrupted one).
+Seed s owns environments s·E … s·E+E−1, reset with seeds ``env_seed(s, e)``. A checkpoint
+holds their complete states (``save_environments``), so a resumed run steps on exactly where the
+uninterrupted one was; environments that cannot be saved are re-created at the resumed
+iteration k and reset with ``env_seed(s, e, k)`` (fresh episodes; docs/checkpoints.md).
+
+With recurrent networks the hidden states and episode-start flags are carried from step to
+step and stored in every transition, as a JAX task's rollout does
+(``rollout.recurrent_rollout``), and the same chunked update trains on them.
 """
 
 from __future__ import annotations
@@ -62,7 +67,8 @@ class HostRollout:
     learner: the run's ``Learner``; seeds: the training seeds (one [E] block of environments
     each); keys: their PRNG keys [S, 2]; workers: worker processes (0: step in this process);
     iteration: the iteration the environments are created at (their reset seeds depend on it).
-    ``key`` (the action-sampling keys [S, 2]) is part of a checkpoint.
+    ``state()`` (the action-sampling keys [S, 2] and, for recurrent networks, the hidden states
+    and start flags) and ``save_environments()`` are part of a checkpoint.
     """
 
     def __init__(
@@ -86,11 +92,28 @@ class HostRollout:
         )
         self.observation = _split_seeds(first, self.seeds)
         self.key = jax.vmap(rollout_key)(keys)
+        self.recurrent = learner.recurrent
+        # recurrent: the hidden states before the next step and its episode-start flags
+        self.memory = learner.fresh_memory((self.seeds, self.n_envs)) if self.recurrent else {}
+        self._fresh_memory = dict(self.memory)
 
-        def policy_step(actor_params, observation, keys):
+        def policy_step(actor_params, critic_params, observation, memory, keys):
             keys, act_keys = jnp.moveaxis(jax.vmap(jax.random.split)(keys), 1, 0)
-            actions, log_prob = learner.act_seeds(actor_params, observation, act_keys, False)
-            return actions, log_prob, keys
+            if not memory:
+                actions, log_prob = learner.act_seeds(actor_params, observation, act_keys, False)
+                return actions, log_prob, memory, keys
+            actions, log_prob, actor_hidden, critic_hidden = learner.act_recurrent_seeds(
+                actor_params,
+                observation,
+                memory["actor_hidden"],
+                memory["start"],
+                act_keys,
+                False,
+                critic_params,
+                memory["critic_hidden"],
+            )
+            memory = dict(memory, actor_hidden=actor_hidden, critic_hidden=critic_hidden)
+            return actions, log_prob, memory, keys
 
         self._policy_step = jax.jit(policy_step)
         self.seconds = {"env_step": 0.0, "policy": 0.0}
@@ -112,24 +135,33 @@ class HostRollout:
                 dead_fraction=np.zeros(shape, np.float32),
             ),
         )
+        if self.recurrent:
+            self._buffers = self._buffers._replace(
+                **{name: np.zeros(shape + x.shape[2:], x.dtype) for name, x in self.memory.items()}
+            )
 
     def trajectory_shapes(self) -> Transition:
         """Shapes and dtypes of ``collect``'s result (to compile the update ahead of time)."""
         return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), self._buffers)
 
-    def warm_up(self, actor_params: Any) -> None:
+    def warm_up(self, actor_params: Any, critic_params: Any = None) -> None:
         """Compile the policy call (so that compile time is measured apart)."""
-        jax.block_until_ready(self._policy_step(actor_params, self.observation, self.key))
+        jax.block_until_ready(
+            self._policy_step(actor_params, critic_params, self.observation, self.memory, self.key)
+        )
 
-    def collect(self, actor_params: Any) -> Transition:
+    def collect(self, actor_params: Any, critic_params: Any = None) -> Transition:
         """``rollout_len`` steps of every environment; transitions [S, T, E, ...] (NumPy; the
-        arrays are reused by the next call)."""
+        arrays are reused by the next call). critic_params [S, C, ...]: recurrent critics only
+        (their hidden states advance with the rollout)."""
         b = self._buffers
         s, e = self.seeds, self.n_envs
         for t in range(self.length):
             start = time.perf_counter()
-            actions, log_prob, self.key = self._policy_step(
-                actor_params, self.observation, self.key
+            for name, value in self.memory.items():  # as they were before the step
+                getattr(b, name)[:, t] = np.asarray(value)
+            actions, log_prob, self.memory, self.key = self._policy_step(
+                actor_params, critic_params, self.observation, self.memory, self.key
             )
             actions = np.asarray(actions)
             b.log_prob[:, t] = np.asarray(log_prob)
@@ -147,7 +179,48 @@ class HostRollout:
             b.truncated[:, t] = result.truncated.reshape(s, e)
             b.episode_return[:, t] = result.episode_return.reshape(s, e)
             self.observation = _split_seeds(result.observation, s)
+            if self.recurrent:  # the next step starts an episode where this one ended one
+                done = b.terminated[:, t] | b.truncated[:, t]
+                self.memory = dict(self.memory, start=done.astype(np.float32))
         return b
+
+    def state(self) -> dict[str, Any]:
+        """The rollout's own state in a checkpoint: the action-sampling keys ``key`` [S, 2] and,
+        for recurrent networks, the hidden states and start flags (``Learner.fresh_memory``)."""
+        return {"key": self.key, **self.memory}
+
+    def load_state(self, state: dict[str, Any]) -> None:
+        """Continue from ``state()``'s values."""
+        self.key = state["key"]
+        self.memory = {name: state[name] for name in self.memory}
+
+    def save_environments(self) -> dict[str, np.ndarray]:
+        """Every environment's complete state, as flat arrays a checkpoint holds: the bytes of
+        each environment's state (``snapshots`` [B] uint8, ``snapshot_sizes`` [S·E] int64), the
+        returns of the episodes under way (``episode_return`` [S, E] float64) and the
+        observation the next step acts on (its fields, [S, E, ...]). Raises ``EnvStateError``
+        where an environment cannot be saved."""
+        states, returns = self.vector.save_state()
+        return {
+            "snapshots": np.frombuffer(b"".join(states), np.uint8),
+            "snapshot_sizes": np.array([len(x) for x in states], np.int64),
+            "episode_return": returns.reshape(self.seeds, self.n_envs),
+            **{name: np.asarray(x) for name, x in self.observation._asdict().items()},
+        }
+
+    def load_environments(self, saved: dict[str, np.ndarray] | None) -> None:
+        """Continue from ``save_environments``'s arrays: every environment steps on from
+        where the saved one was. None: the environments keep the fresh episodes they were
+        created with, and the recurrent memory starts afresh with them."""
+        if saved is None:
+            self.memory = dict(self._fresh_memory)
+            return
+        data = np.asarray(saved["snapshots"], np.uint8).tobytes()
+        ends = np.cumsum(np.asarray(saved["snapshot_sizes"], np.int64))
+        states = [data[a:b] for a, b in zip(np.concatenate([[0], ends[:-1]]), ends, strict=True)]
+        returns = np.asarray(saved["episode_return"], np.float64).reshape(-1)
+        self.vector.load_state(states, returns)
+        self.observation = Observation(*(np.asarray(saved[name]) for name in Observation._fields))
 
     def close(self) -> None:
         self.vector.close()
@@ -234,10 +307,23 @@ class HostEvaluator:
             factories[self._film_slot()] = lambda: film.env
         self.vector = HostVector(factories, workers)
 
-        def policy(actor_params, observation, keys):
+        # recurrent actors: their hidden states and start flags [S, episodes], reset with the
+        # environments, carried from step to step (as ``rollout.evaluate_episodes`` does)
+        self._memory = {}
+        if learner.recurrent:
+            memory = learner.fresh_memory((len(seeds), episodes))
+            self._memory = {name: memory[name] for name in ("actor_hidden", "start")}
+
+        def policy(actor_params, observation, memory, keys):
             keys, act_keys = jnp.moveaxis(jax.vmap(jax.random.split)(keys), 1, 0)
-            actions = learner.act_seeds(actor_params, observation, act_keys, deterministic)[0]
-            return actions, keys
+            if not memory:
+                actions = learner.act_seeds(actor_params, observation, act_keys, deterministic)[0]
+                return actions, memory, keys
+            actions, _, hidden, _ = learner.act_recurrent_seeds(
+                actor_params, observation, memory["actor_hidden"], memory["start"], act_keys,
+                deterministic,
+            )  # fmt: skip
+            return actions, dict(memory, actor_hidden=hidden), keys
 
         self._act = jax.jit(policy)
 
@@ -297,21 +383,27 @@ class HostEvaluator:
         if recording is not None and self.film.steps is not None:
             limit = self.film.steps
         observation = self.vector.reset(seeds)
+        memory = self._memory
         total = np.zeros((s * k,), np.float64)
         running = np.ones((s * k,), bool)
         for t in range(self.task.episode_length):
             if slot is not None and running[slot] and t < limit:
                 recording.frames.append(np.asarray(self.film.env.render()))
-            actions, keys = self._act(actor_params, _split_seeds(observation, s), keys)
+            actions, memory, keys = self._act(
+                actor_params, _split_seeds(observation, s), memory, keys
+            )
             actions = np.asarray(actions)
             result = self.vector.step(actions.reshape((s * k,) + actions.shape[2:]))
             if slot is not None and running[slot]:
                 recording.rewards.append(result.reward[slot])
             total += np.where(running, result.reward, 0.0)
-            running &= ~(result.terminated | result.truncated)
+            done = result.terminated | result.truncated
+            running &= ~done
             if not running.any():
                 break
             observation = result.observation
+            if memory:
+                memory = dict(memory, start=done.reshape(s, k).astype(np.float32))
         return total.reshape(s, k)
 
     def __call__(self, actor_params: Any, evaluation: int) -> np.ndarray:

@@ -7,7 +7,8 @@ GAE and runs every update, plus the compiled rollout of JAX environments that fe
 - ``rollout(state, rollout_state)``: a JAX task's transitions [T, E, ...] (host tasks produce
   the same ``Transition`` from Python, ``training/host.py``);
 - ``run_chunk``: rollout then update, ``iterations`` times, for every seed (JAX tasks);
-- ``act_seeds`` / ``compile_update``: the policy and the update for host tasks.
+- ``act_seeds`` / ``act_recurrent_seeds`` / ``compile_update``: the policy and the update for
+  host tasks.
 """
 
 from __future__ import annotations
@@ -27,7 +28,6 @@ from lvmarl.algorithms.minibatches import run_epochs
 from lvmarl.algorithms.ppo import apply_updates, make_optimizer, make_ppo_step
 from lvmarl.algorithms.types import ActorBatch, Chunks, masked_mean, normalize_advantages
 from lvmarl.envs.base import Observation, Task, agent_states
-from lvmarl.envs.host import is_host
 from lvmarl.networks.mlp import Actor, Critic
 from lvmarl.training.batching import default_batch, map_leading
 from lvmarl.training.config import TrainConfig
@@ -37,6 +37,7 @@ from lvmarl.training.rollout import (
     Evaluation,
     Transition,
     act,
+    act_recurrent,
     evaluate_episodes,
     recurrent_rollout,
     rollout,
@@ -83,9 +84,6 @@ class Learner:
         self.num_agents = task.num_agents
         self.recurrent = config.recurrent
         self.hidden_size = config.hidden[-1]
-        if self.recurrent and is_host(task):
-            # host rollouts (training/host.py) carry no hidden states
-            raise ValueError(f"recurrent=true needs a JAX task; env {config.env} is a host task")
         self.actor = Actor(
             hidden=config.hidden,
             action_dim=task.action_dim,
@@ -301,13 +299,20 @@ class Learner:
         )
         state = RolloutState(env_state=env_state, observation=observation, key=rollout_key(key))
         if self.recurrent:
-            envs, width = self.config.n_envs, self.hidden_size
-            state = state.replace(
-                actor_hidden=jnp.zeros((envs, self.num_agents, width), jnp.float32),
-                critic_hidden=jnp.zeros((envs, self.value_channels, width), jnp.float32),
-                start=jnp.ones((envs,), jnp.float32),  # every environment was just reset
-            )
+            state = state.replace(**self.fresh_memory((self.config.n_envs,)))
         return state
+
+    def fresh_memory(self, lead: tuple[int, ...]) -> dict[str, jax.Array]:
+        """A recurrent rollout's memory where every environment was just reset, for
+        environments of leading shape ``lead`` ([E], or [S, E] on a host task): zero hidden
+        states ``actor_hidden`` [..., N, H] and ``critic_hidden`` [..., V, H], and ``start``
+        [...] 1."""
+        width = self.hidden_size
+        return {
+            "actor_hidden": jnp.zeros(lead + (self.num_agents, width), jnp.float32),
+            "critic_hidden": jnp.zeros(lead + (self.value_channels, width), jnp.float32),
+            "start": jnp.ones(lead, jnp.float32),
+        }
 
     # -- one iteration ----------------------------------------------------------------------
 
@@ -662,6 +667,36 @@ class Learner:
             return act(self.policy, self.agent_params(params), obs, k, deterministic)
 
         return jax.vmap(one)(actor_params, observation, key)
+
+    def act_recurrent_seeds(
+        self,
+        actor_params: Any,
+        observation: Observation,
+        actor_hidden: jax.Array,
+        start: jax.Array,
+        key: jax.Array,
+        deterministic: bool,
+        critic_params: Any = None,
+        critic_hidden: jax.Array | None = None,
+    ):
+        """``act_seeds`` for recurrent networks, one step of a host rollout or evaluation:
+        actions [S, E, N, A], log-probs [S, E, N], and the hidden states after the step, the
+        actors' [S, E, N, H] and (given ``critic_params`` [S, C, ...] and ``critic_hidden``
+        [S, E, V, H]) the critics' [S, E, V, H], else None; each state is reset first where
+        ``start`` [S, E] is 1, as in ``rollout.recurrent_rollout``.
+        """
+
+        def one(params, critic, obs, hidden, value_hidden, flags, k):
+            actions, log_prob, hidden = act_recurrent(
+                self.policy_step, self.agent_params(params), obs, hidden, flags, k, deterministic
+            )
+            if critic is not None:
+                value_hidden = self._critic_step(critic, obs, value_hidden, flags)
+            return actions, log_prob, hidden, value_hidden
+
+        return jax.vmap(one)(
+            actor_params, critic_params, observation, actor_hidden, critic_hidden, start, key
+        )
 
     def init_seeds(self, keys: jax.Array) -> LearnerState:
         """Fresh learner states for every seed key [S, 2].

@@ -37,6 +37,7 @@ from lvmarl.algorithms.metrics import UpdateMetrics
 from lvmarl.config import ConfigError, build, load_yaml, save_yaml, to_dict
 from lvmarl.envs import Task, make
 from lvmarl.envs.host import is_host
+from lvmarl.envs.snapshot import EnvStateError
 from lvmarl.logging.loggers import Loggers
 from lvmarl.logging.metrics import (
     MetricsWriter,
@@ -141,6 +142,7 @@ class JaxBackend:
     checkpointed state: the learner states and the rollout states (environments included)."""
 
     kind = "jax"
+    format_version = 1  # a JAX task's checkpoint has not changed since version 1
 
     def __init__(self, learner: Learner, keys: jax.Array, chunk_sizes: list[int], eval_key):
         self.states = learner.init_seeds(keys)
@@ -175,6 +177,10 @@ class JaxBackend:
     def hold(self, stopped: np.ndarray, previous: dict[str, Any]) -> None:
         self.load(_hold(stopped, self.state(), previous))
 
+    def checkpoint_items(self) -> tuple[dict[str, Any], dict[str, Any]]:
+        """Nothing beyond the state: it holds the environments."""
+        return {}, {}
+
     def finite(self) -> np.ndarray:
         return _seed_finite(self.states)
 
@@ -197,10 +203,14 @@ class JaxBackend:
 
 class HostBackend:
     """A host task: environments stepped from Python, then the compiled update. Its
-    checkpointed state: the learner states and the action-sampling keys; the environments are
-    re-created at ``iteration`` (reset seeds derived from the seed and the iteration)."""
+    checkpointed state: the learner states, the action-sampling keys and (recurrent networks)
+    the hidden states, and the environments' complete states as the checkpoint's
+    ``environments`` item where they can be saved (``checkpoint_items``). The environments are
+    created at ``iteration`` (reset seeds derived from the seed and the iteration); a resumed
+    run then puts the saved states back (``resume_environments``)."""
 
     kind = "host"
+    format_version = 2
 
     def __init__(
         self, learner: Learner, task: Any, seeds: list[int], keys: jax.Array, iteration: int = 0
@@ -209,24 +219,46 @@ class HostBackend:
         self.states = learner.init_seeds(keys)
         self.rollout = HostRollout(task, learner, seeds, keys, config.env_workers, iteration)
         self.evaluator = HostEvaluator(task, learner, seeds, config.eval_episodes, 0)
-        self.rollout.warm_up(self.states.actor_params)
+        self.rollout.warm_up(self.states.actor_params, self._critic_params())
         self.update = learner.compile_update(self.states, self.rollout.trajectory_shapes())
         self.seconds = {"update": 0.0}
         self.eval_extras: dict[str, np.ndarray] = {}
 
     @staticmethod
     def state_shapes(learner: Learner, keys: jax.Array) -> dict[str, Any]:
+        memory = {}
+        if learner.recurrent:
+            lead = (keys.shape[0], learner.config.n_envs)
+            memory = jax.eval_shape(lambda: learner.fresh_memory(lead))
         return {
             "learner": jax.eval_shape(jax.vmap(learner.init), keys),
-            "rollout": {"key": jax.ShapeDtypeStruct(keys.shape, keys.dtype)},
+            "rollout": {"key": jax.ShapeDtypeStruct(keys.shape, keys.dtype), **memory},
         }
 
     def state(self) -> dict[str, Any]:
-        return {"learner": self.states, "rollout": {"key": self.rollout.key}}
+        return {"learner": self.states, "rollout": self.rollout.state()}
 
     def load(self, state: dict[str, Any]) -> None:
         self.states = state["learner"]
-        self.rollout.key = state["rollout"]["key"]
+        self.rollout.load_state(state["rollout"])
+
+    def checkpoint_items(self) -> tuple[dict[str, Any], dict[str, Any]]:
+        """The checkpoint's further items and meta entries: the environments' states, or why
+        they cannot be saved."""
+        try:
+            environments = self.rollout.save_environments()
+        except EnvStateError as error:
+            return {}, {"environments": {"saved": False, "reason": str(error)}}
+        return {"environments": environments}, {"environments": {"saved": True}}
+
+    def resume_environments(self, saved: dict[str, np.ndarray] | None) -> None:
+        """Put the checkpoint's environments back (``checkpoint_items``); None: keep the fresh
+        episodes the environments were created with."""
+        self.rollout.load_environments(saved)
+
+    def _critic_params(self) -> Any:
+        """The critics' parameters where the rollout needs them (recurrent critics)."""
+        return self.states.critic_params if self.rollout.recurrent else None
 
     def hold(self, stopped: np.ndarray, previous: dict[str, Any]) -> None:
         self.load(_hold(stopped, self.state(), previous))
@@ -237,7 +269,7 @@ class HostBackend:
     def run(self, iterations: int) -> UpdateMetrics:
         metrics = []
         for _ in range(iterations):
-            trajectory = self.rollout.collect(self.states.actor_params)
+            trajectory = self.rollout.collect(self.states.actor_params, self._critic_params())
             start = time.perf_counter()
             self.states, m = self.update(self.states, trajectory)
             metrics.append(jax.device_get(m))
@@ -268,7 +300,9 @@ class Resume:
 
     step: the checkpoint's iteration (0 and no state: the run had none, it starts again);
     state / meta: the restored state and the checkpoint's meta; discard: newer checkpoints, to
-    be removed when the run goes on (an older one was chosen).
+    be removed when the run goes on (an older one was chosen). A host task's environments:
+    ``environments``, the checkpoint's saved states (``HostBackend.checkpoint_items``), or
+    None with ``fresh_episodes`` saying why the resumed run starts fresh episodes instead.
     """
 
     run_dir: Path
@@ -276,6 +310,8 @@ class Resume:
     state: Any = None
     meta: dict[str, Any] | None = None
     discard: list[int] = field(default_factory=list)
+    environments: dict[str, np.ndarray] | None = None
+    fresh_episodes: str | None = None
 
 
 def load_run_config(run_dir: str | Path, progress: bool | None = None) -> TrainConfig:
@@ -303,13 +339,34 @@ def restore_checkpoint(
     checkpoints: Checkpoints, step: int, target: Any, digest: str
 ) -> tuple[Any, dict[str, Any]]:
     """``checkpoints.restore``; a refusal names the next older checkpoint, if there is one."""
+    return _or_older(checkpoints, step, lambda: checkpoints.restore(step, target, digest))
+
+
+def _or_older(checkpoints: Checkpoints, step: int, read: Any) -> Any:
+    """``read()``; a refusal names the checkpoint older than ``step``, if there is one."""
     try:
-        return checkpoints.restore(step, target, digest)
+        return read()
     except CheckpointError as error:
         older = [s for s in checkpoints.steps() if s < step]
         if not older:
             raise
         raise CheckpointError(f"{error}; try an older one with checkpoint={older[-1]}") from None
+
+
+def _saved_environments(
+    checkpoints: Checkpoints, step: int, meta: dict[str, Any]
+) -> tuple[dict[str, np.ndarray] | None, str | None]:
+    """A host checkpoint's environments, or None and why there are none."""
+    if meta["format_version"] < 2:
+        version = meta["format_version"]
+        return None, f"checkpoint {step} has format version {version}, without environments"
+    record = meta.get("environments", {})
+    if not record.get("saved"):
+        return None, f"the environments could not be saved ({record.get('reason')})"
+    item = _or_older(
+        checkpoints, step, lambda: checkpoints.restore_item(step, "environments", meta)
+    )
+    return item, None
 
 
 def _finished_without_checkpoints(run_dir: Path) -> bool:
@@ -351,6 +408,9 @@ def prepare_resume(
         learner = Learner(config, task)
         target = state_shapes(learner, task, seed_keys(config))
         state, meta = restore_checkpoint(checkpoints, step, target, config_digest(config))
+        environments, fresh = None, None
+        if is_host(task):
+            environments, fresh = _saved_environments(checkpoints, step, meta)
     finally:
         checkpoints.close()
     if not metrics_prefix_ok(
@@ -365,7 +425,8 @@ def prepare_resume(
             f"run {str(run_dir)!r} is complete at checkpoint {step} "
             f"({meta['iteration']} of {config.iterations} iterations); nothing to resume"
         )
-    return Resume(run_dir, step, state, meta, [s for s in steps if s > step])
+    discard = [s for s in steps if s > step]
+    return Resume(run_dir, step, state, meta, discard, environments, fresh)
 
 
 # -- interrupts -------------------------------------------------------------------------------
@@ -554,6 +615,8 @@ def train(
             backend = JaxBackend(learner, keys, chunk_sizes, eval_base_key(config))
         if resume is not None and resume.state is not None:
             backend.load(resume.state)
+            if isinstance(backend, HostBackend):
+                backend.resume_environments(resume.environments)
         compile_seconds = time.perf_counter() - compile_start
         try:
             return _train_loop(
@@ -635,10 +698,16 @@ def _train_loop(
     else:
         head += f"initial eval return {np.mean(book.initial_eval):.2f}"
     progress.write(head)
+    if meta is not None and resume.fresh_episodes is not None:
+        progress.write(
+            f"lvmarl: warning: {resume.fresh_episodes}: the environments start fresh episodes, "
+            "so the numbers from here on differ from an uninterrupted run's"
+        )
 
     train_seconds = 0.0
     last_checkpoint = resume.step if meta is not None else None
     checkpoint_failed = None
+    warned_unsaved: list[str] = []  # the environments cannot be saved (said once)
 
     def save() -> None:
         nonlocal last_checkpoint, checkpoint_failed
@@ -656,8 +725,19 @@ def _train_loop(
             metrics_sha256=writer.sha256(),
             complete=bool(book.iteration == config.iterations or stopped.all()),
         )
+        items, notes = backend.checkpoint_items()
+        document.update(notes)
+        unsaved = notes.get("environments", {}).get("reason")
+        if unsaved is not None and not warned_unsaved:
+            warned_unsaved.append(unsaved)
+            progress.write(
+                f"lvmarl: warning: the environments cannot be saved ({unsaved}); a run resumed "
+                "from these checkpoints starts fresh episodes"
+            )
         try:
-            checkpoints.save(book.iteration, backend.state(), document)
+            checkpoints.save(
+                book.iteration, backend.state(), document, items, backend.format_version
+            )
         except OSError as error:  # a full disk: keep the previous checkpoints and go on
             checkpoint_failed = f"{type(error).__name__}: {error}"
             progress.write(
@@ -844,6 +924,9 @@ def _summary(
         else {
             "iteration": resume.step,
             "checkpoint": str(resume.run_dir / "checkpoints" / str(resume.step)),
+            # a host task's environments: the checkpoint's, or fresh episodes (and why)
+            "environments": "fresh episodes" if resume.fresh_episodes else "restored",
+            "fresh_episodes_reason": resume.fresh_episodes,
         },
         "segments": segments,
         "checkpoint": None if checkpoint is None else str(checkpoint),
