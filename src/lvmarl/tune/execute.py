@@ -30,6 +30,7 @@ from typing import Any
 import yaml
 
 from lvmarl.sweep.execute import POLL_SECONDS, LocalBackend, RayBackend, Signals
+from lvmarl.sweep.grid import cli_token
 from lvmarl.sweep.runs import read_summary, train_args
 from lvmarl.tune import figures
 from lvmarl.tune.objective import metric_name, score
@@ -57,6 +58,11 @@ class TrialRun:
     path: Path
     params: dict[str, Any]
     attempts: int = 0
+
+
+def _shown(params: dict[str, Any]) -> str:
+    """``clip+value_clip=0.05 lr_decay=true``: drawn values as the command line writes them."""
+    return " ".join(f"{name}={cli_token(value)}" for name, value in params.items())
 
 
 def trial_name(number: int) -> str:
@@ -185,8 +191,7 @@ class Tuner:
         env = trial_environment(self.plan.storage, self.plan.study, run.number)
         self.backend.start(run, args, self.plan.logs / f"{run.name}.log", env)
         self.active[run.name] = run
-        shown = " ".join(f"{k}={v}" for k, v in run.params.items())
-        self.say(f"start trial {run.number} (attempt {run.attempts}): {shown}")
+        self.say(f"start trial {run.number} (attempt {run.attempts}): {_shown(run.params)}")
 
     def wanted(self) -> bool:
         """Whether the study needs another trial besides those ended or under way anywhere."""
@@ -325,7 +330,7 @@ class Tuner:
         best = best_trial(trials)
         if best is not None:
             config = write_best(self.plan, best)
-            shown = " ".join(f"{k}={v}" for k, v in best.params.items())
+            shown = _shown(best.params)
             lines.insert(0, f"best: trial {best.number}, score {best.value:.4g}: {shown}")
             lines.append(f"best configuration: {config} (lvmarl train config={config})")
         label = self._score_label(best)
