@@ -319,12 +319,14 @@ def judge_best(
         for a, b in pairs:
             if a in by and b in by:
                 checks.append((f"{a} above {b}", iqm(by[a][2]) > iqm(by[b][2])))
+        missing = [a for a in algos if a not in by]
+        if missing:
+            # the claim compares all of them: what was run is shown, no verdict is drawn
+            reason = f"not run yet: {', '.join(missing)} (the runs that exist are below)"
+            return Finding(NOT_RUN, reason, tuple(_final_table(found)))
         held = sum(ok for _, ok in checks)
         verdict = AGREES if held == len(checks) else PARTLY if held else DISAGREES
         reason = "; ".join(f"{text}: {'yes' if ok else 'no'}" for text, ok in checks)
-        missing = [a for a in algos if a not in by]
-        if missing:
-            reason += f"; not run yet: {', '.join(missing)}"
         return Finding(verdict, reason, tuple(_final_table(found)))
 
     return judge

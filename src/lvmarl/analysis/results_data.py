@@ -8,7 +8,9 @@ A *panel* is one panel folder of one experiment (``<root>/<experiment>/cpu/<pane
 - ``runs.csv``: one row per run folder: the keys that set runs apart (algo, n_envs,
   fixed_order, share_actor), its seeds, steps, status and wall-clock seconds;
 - ``curves.csv``: (run, seed, env_steps, metric, value) at a coarse step grid: every
-  evaluation, and the per-iteration diagnostics at about ``CURVE_POINTS`` points per run;
+  evaluation, and the per-iteration diagnostics at about ``CURVE_POINTS`` points per run (the
+  training return at those points, a diagnostic by position as the maximum since the previous
+  point);
 - ``finals.csv``: (run, seed, statistic, value): the last evaluation of each seed, and the
   maximum and the final (mean of the last quarter) of each diagnostic over training.
 
@@ -88,6 +90,13 @@ class PanelData:
         return hashlib.sha256(text.encode()).hexdigest()
 
 
+def window_max(values: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """At each kept index, the maximum of ``values`` since the previous kept index (the first:
+    of everything up to it)."""
+    starts = np.concatenate([[0], keep[:-1] + 1])
+    return np.array([values[a : b + 1].max() for a, b in zip(starts, keep, strict=True)])
+
+
 def _same(a: Any, b: Any) -> bool:
     """Equal as numbers where both are numbers (a table reads 20 back as 20.0), else as text."""
     try:
@@ -147,7 +156,12 @@ def reduce_run(run: Run, name: str) -> tuple[list[dict], list[dict]]:
             if not len(ys):
                 continue
             keep = _thin(len(ys))
-            add(metric, xs[keep], ys[keep])
+            if metric in DIAGNOSTICS:
+                add(metric, xs[keep], ys[keep])
+            else:
+                # a diagnostic by position keeps the largest value of each stretch of the grid,
+                # so that a spike between two grid points is not lost
+                add(metric, xs[keep], window_max(ys, keep))
             if metric != "train_return":
                 finals.append(_final(name, sample.seed, f"max_{metric}", np.max(ys)))
             tail = tail_mean(ys)

@@ -209,16 +209,18 @@ def _draw_variance(claim: Claim, evidence: Evidence, fig) -> None:
                          marker="o", ms=3, capsize=2, label=algo, color=COLOURS[algo])  # fmt: skip
             last = data.by_position(run, "max", "adv_variance")[-1].removeprefix("max_")
             factor = data.by_position(run, "max", "factor_max")[-1].removeprefix("max_")
-            _seed_band(bottom, data.curve(run, last), f"{algo} variance, last position",
-                       color=COLOURS[algo])  # fmt: skip
-            _seed_band(bottom, data.curve(run, factor), f"{algo} factor_max, last position",
-                       color=COLOURS[algo], linestyle="--")  # fmt: skip
+            for column, name, style in ((last, "variance", "-"), (factor, "factor_max", "--")):
+                label = f"{algo} {name}, last position"
+                curves = data.curve(run, column)
+                _seed_band(bottom, curves, label, color=COLOURS[algo], linestyle=style)
         top.set_yscale("log")
         top.set_title(source.panel, fontsize=9)
         top.set_xlabel("update position k")
-        top.set_ylabel("max over training of adv_var_pos_k", fontsize=8)
+        top.set_ylabel("max over training of adv_var_pos_k\n(mean; bars: min-max over seeds)",
+                       fontsize=7)  # fmt: skip
         bottom.set_yscale("log")
         bottom.set_xlabel("environment steps")
+        bottom.set_ylabel("largest since the previous point", fontsize=7)
         for ax in (top, bottom):
             ax.grid(alpha=0.3, which="both")
             _legend(ax)
