@@ -61,7 +61,7 @@ class Budget:
     ``panels`` it covers (None: all), training ``keys`` that replace the experiment's (a
     list for a grid key replaces that key's values), ``panel_keys`` that replace those of one
     panel (``total_steps`` and ``seeds`` included), and the ``hours`` it is expected to take
-    on one 2-core machine (None: not measured). For ``paper/theory``: ``theory`` holds the
+    on one shared 2-core machine, two runs at a time (None: no estimate). For ``paper/theory``: ``theory`` holds the
     keys of each theory command instead."""
 
     steps: int | None = None
@@ -191,7 +191,7 @@ EXPERIMENTS: dict[str, Experiment] = {
                     CPU_STEPS,
                     CPU_SEEDS,
                     panels=tuple(p for p in _mpe_panels() if p.endswith("-continuous")),
-                    hours=1.5,
+                    hours=1.0,
                 ),
             },
         ),
@@ -219,7 +219,7 @@ EXPERIMENTS: dict[str, Experiment] = {
                     CPU_SEEDS,
                     panels=("HalfCheetah-6x1",),
                     keys={"algo": ["clip_hatrpo", "hatrpo", "mappo"]},
-                    hours=1.5,
+                    hours=2.5,
                 ),
             },
         ),
@@ -271,7 +271,8 @@ EXPERIMENTS: dict[str, Experiment] = {
                     panels=VARIANCE_TASKS,
                     keys={"algo": list(HAPPO_PAIR)},
                     panel_keys={"Humanoid-17x1": {"total_steps": 500_000, "seeds": 1}},
-                    hours=3.0,
+                    # measured: HalfCheetah-6x1 1.5 h, Humanoid-17x1 0.9 h (two runs at once)
+                    hours=5.0,
                 ),
             },
         ),
@@ -290,7 +291,7 @@ EXPERIMENTS: dict[str, Experiment] = {
                     CPU_SEEDS,
                     panels=("HalfCheetah-6x1",),
                     keys={"n_envs": [10, 5]},
-                    hours=2.0,
+                    hours=4.0,
                 ),
             ),
         ),
@@ -309,7 +310,7 @@ EXPERIMENTS: dict[str, Experiment] = {
                     CPU_SEEDS,
                     panels=("HalfCheetah-6x1",),
                     keys={"fixed_order": [True]},
-                    hours=0.7,
+                    hours=1.5,
                 ),
             ),
         ),
