@@ -61,8 +61,8 @@ class Budget:
     ``panels`` it covers (None: all), training ``keys`` that replace the experiment's (a
     list for a grid key replaces that key's values), ``panel_keys`` that replace those of one
     panel (``total_steps`` and ``seeds`` included), and the ``hours`` it is expected to take
-    on one shared 2-core machine, two runs at a time (None: no estimate). For ``paper/theory``: ``theory`` holds the
-    keys of each theory command instead."""
+    on one shared 2-core machine, two runs at a time (None: no estimate). For
+    ``paper/theory``: ``theory`` holds the keys of each theory command instead."""
 
     steps: int | None = None
     seeds: int = 1
