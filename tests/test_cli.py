@@ -180,7 +180,9 @@ def test_yaml_bool_for_integer_key_is_refused(workdir):
 def test_unknown_command_and_theory_command(capsys):
     code, _, err = run_main(["frobnicate"], capsys)
     assert code == 2
-    assert_one_line_error(err, "'frobnicate'", "train, eval, theory, list, help")
+    # the valid choices are every command of the table, in its order
+    assert_one_line_error(err, "'frobnicate'", "valid choices: " + ", ".join(cli.COMMANDS))
+    assert {"train", "eval", "theory", "list", "help", "results", "tune"} <= set(cli.COMMANDS)
     code, _, err = run_main(["theory", "nope"], capsys)
     assert code == 2
     assert_one_line_error(err, "'nope'", "prop1, converge")

@@ -1,17 +1,10 @@
 """``lvmarl <command> key=value ...``
 
-Commands: ``train`` (the default job: clip-HAPPO on MPE simple_spread; ``resume=RUN_DIR``
-continues a run), ``eval RUN_DIR`` (a saved policy's returns, and an animation),
-``sweep key=v1,v2 ... out=DIR`` (a grid of training runs, each in a subprocess; run again, it
-skips the finished runs, resumes the interrupted ones and retries the failed ones),
-``tune key=...`` (a hyperparameter search with Optuna, each trial a training run; run
-again, the study goes on), ``theory prop1``, ``theory converge``, ``plot SOURCE`` and ``report
-SOURCE`` (learning curves, tables and an HTML report of the runs under a folder), ``experiment
-NAME`` (one of the paper's figures: its sweep at a budget, then its report; ``experiment list``
-shows the table),
-``list`` (algorithms and environments),
-``help [command]``. Every bad key or value, and every unusable run folder or checkpoint, is a
-one-line error naming it and the valid choices, exit code 2.
+The commands are the table ``COMMANDS``: what runs each, its lines in the usage text
+(``lvmarl help``) and the keys that ``lvmarl help <command>`` describes (``lvmarl help
+experiment``: the keys of ``lvmarl experiment NAME``); dispatch, usage, help and the
+unknown-command error all read it. Every bad key or value, and every unusable run
+folder or checkpoint, is a one-line error naming it and the valid choices, exit code 2.
 
 Exit codes of ``train``: 0 when every seed finished; 1 when a seed was stopped on non-finite
 numbers (the others' results are kept); 128 + the signal (130 for SIGINT, 143 for SIGTERM) when
@@ -21,36 +14,14 @@ interrupted (a checkpoint is written; ``resume=`` continues).
 from __future__ import annotations
 
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields
+from functools import partial
 from pathlib import Path
 
 from lvmarl.config import ConfigError, build, describe, field, load_yaml, parse_assignments
 
-USAGE = """usage: lvmarl <command> [key=value ...]
-
-commands:
-  train              train an algorithm on a task (default: clip_happo on mpe/simple_spread)
-  train resume=DIR   continue an interrupted run from its latest checkpoint
-  eval DIR           evaluate a run's saved policies (render=true: an animation of an episode)
-  sweep out=DIR      train a grid of configurations (algo=happo,clip_happo hidden=[64],[128]),
-                     one run folder each; again: skip finished, resume interrupted, retry failed
-  tune key=...       search hyperparameters with Optuna (space=paper/ppo, lr=1e-4:1e-3:log,
-                     clip=0.1,0.2): a run folder per trial; again: the study goes on
-  tune list          the named search spaces
-  theory prop1       Proposition 1: ratio-product growth in the 2N-agent majority game
-  theory converge    Algorithm 1 with exact updates on small cooperative games
-  plot SOURCE        learning curves (IQM, bootstrap CIs) of the runs under SOURCE
-  report SOURCE      figures, tables, one HTML page and a marl-eval JSON of those runs
-  experiment NAME    one of the paper's figures: its sweep (budget=small|medium|paper), then
-                     its report; again: skip what is finished, redo the report
-  experiment list    the named experiments, their grids and budgets
-  results            docs/results.md and its figures, from the reduced data of the
-                     budget=cpu experiments (runs=DIR: reduce their finished panels first)
-  list               the algorithms and environments
-  help [command]     the keys of a command, with defaults
-
-examples:
+EXAMPLES = """examples:
   lvmarl train
   lvmarl train algo=happo env=mpe/simple_reference seeds=3 total_steps=2000000
   lvmarl train config=runs/mpe/simple_spread/clip_happo/<stamp>/config.yaml
@@ -368,66 +339,210 @@ def _list() -> int:
     return 0
 
 
+def _train_keys():
+    from lvmarl.training.config import TrainConfig
+
+    return TrainConfig
+
+
+def _eval_keys():
+    from lvmarl.training.evaluate import EvalConfig
+
+    return EvalConfig
+
+
+def _sweep_keys():
+    from lvmarl.sweep import SweepConfig
+
+    return SweepConfig
+
+
+def _tune_keys():
+    from lvmarl.tune import TuneConfig
+
+    return TuneConfig
+
+
+def _analysis_keys(command: str):
+    from lvmarl.analysis import commands
+
+    return commands.PlotConfig if command == "plot" else commands.ReportConfig
+
+
+def _experiment_keys():
+    from lvmarl.experiments import ExperimentConfig
+
+    return ExperimentConfig
+
+
+def _results_keys():
+    from lvmarl.analysis.results_page import ResultsConfig
+
+    return ResultsConfig
+
+
+def _theory_keys(command: str):
+    from lvmarl.theory import commands
+
+    return commands.Prop1Config if command == "prop1" else commands.ConvergeConfig
+
+
+ANY_TRAIN_KEY = "  and every key of lvmarl help train: "
+
+
+@dataclass(frozen=True)
+class Command:
+    """One command of ``lvmarl``: the function that runs it (given the words after its name),
+    its lines in the usage text (form, what it does), the configuration class that ``lvmarl
+    help <help_name>`` describes (a function importing it when asked; None: no keys), and the
+    lines that help prints after the keys."""
+
+    run: Callable[[Sequence[str]], int]
+    usage: tuple[tuple[str, str], ...]
+    keys: Callable[[], type] | None = None
+    help_name: str = ""
+    notes: tuple[str, ...] = ()
+
+
+def _theory_help(command: str) -> Command:
+    return Command(_theory, (), partial(_theory_keys, command), f"theory {command}")
+
+
+# The one table of the commands: dispatch, usage, help and the errors all read it.
+COMMANDS: dict[str, Command] = {
+    "train": Command(
+        _train,
+        (
+            ("train", "train an algorithm on a task (default: clip_happo on mpe/simple_spread)"),
+            ("train resume=DIR", "continue an interrupted run from its latest checkpoint"),
+        ),
+        _train_keys,
+        notes=(
+            f"  {'config':24s} {'':28s} a config.yaml to start from (replays a run)",
+            f"  {'resume':24s} {'':28s} a run folder to continue from its latest checkpoint",
+            f"  {'checkpoint':24s} {'':28s} with resume: the iteration of an older checkpoint",
+        ),
+    ),
+    "eval": Command(
+        _eval,
+        (
+            (
+                "eval DIR",
+                "evaluate a run's saved policies (render=true: an animation of an episode)",
+            ),
+        ),
+        _eval_keys,
+    ),
+    "sweep": Command(
+        _sweep,
+        (
+            (
+                "sweep out=DIR",
+                "train a grid of configurations (algo=happo,clip_happo hidden=[64],[128]),\n"
+                "one run folder each; again: skip finished, resume interrupted, retry failed",
+            ),
+        ),
+        _sweep_keys,
+        notes=(
+            ANY_TRAIN_KEY + "one value, or several to sweep (a comma list; for hidden and "
+            "weight_clip bracketed values: hidden=[64,64],[128,128])",
+        ),
+    ),
+    "tune": Command(
+        _tune,
+        (
+            (
+                "tune key=...",
+                "search hyperparameters with Optuna (space=paper/ppo, lr=1e-4:1e-3:log,\n"
+                "clip=0.1,0.2): a run folder per trial; again: the study goes on",
+            ),
+            ("tune list", "the named search spaces"),
+        ),
+        _tune_keys,
+        notes=(
+            ANY_TRAIN_KEY + "one value (fixed), choices to search (clip=0.1,0.2; "
+            "hidden=[64],[128]), a range (lr=1e-4:1e-3:log, n_envs=10:40), or keys tied to one "
+            "value (ppo_epochs+critic_epochs=5,10); lvmarl tune list: named spaces",
+        ),
+    ),
+    "theory": Command(
+        _theory,
+        (
+            ("theory prop1", "Proposition 1: ratio-product growth in the 2N-agent majority game"),
+            ("theory converge", "Algorithm 1 with exact updates on small cooperative games"),
+        ),
+    ),
+    "plot": Command(
+        partial(_analysis, "plot"),
+        (("plot SOURCE", "learning curves (IQM, bootstrap CIs) of the runs under SOURCE"),),
+        partial(_analysis_keys, "plot"),
+    ),
+    "report": Command(
+        partial(_analysis, "report"),
+        (("report SOURCE", "figures, tables, one HTML page and a marl-eval JSON of those runs"),),
+        partial(_analysis_keys, "report"),
+    ),
+    "experiment": Command(
+        _experiment,
+        (
+            (
+                "experiment NAME",
+                "one of the paper's figures: its sweep (budget=small|medium|paper|cpu), then\n"
+                "its report; again: skip what is finished, redo the report",
+            ),
+            ("experiment list", "the named experiments, their grids and budgets"),
+        ),
+        _experiment_keys,
+        notes=("  lvmarl experiment list: the experiments (NAME), their grids and budgets",),
+    ),
+    "results": Command(
+        _results,
+        (
+            (
+                "results",
+                "docs/results.md and its figures, from the reduced data of the\n"
+                "budget=cpu experiments (runs=DIR: reduce their finished panels first)",
+            ),
+        ),
+        _results_keys,
+    ),
+    "list": Command(lambda argv: _list(), (("list", "the algorithms and environments"),)),
+    "help": Command(
+        lambda argv: _help(argv), (("help [command]", "the keys of a command, with defaults"),)
+    ),
+}
+# what lvmarl help describes beyond the commands' own names
+HELP_TOPICS: dict[str, Command] = {
+    **{c.help_name or name: c for name, c in COMMANDS.items() if c.keys is not None},
+    **{f"theory {t}": _theory_help(t) for t in ("prop1", "converge")},
+}
+
+
+def usage() -> str:
+    """The usage text: every command's lines from ``COMMANDS``, then the examples."""
+    lines = ["usage: lvmarl <command> [key=value ...]", "", "commands:"]
+    for command in COMMANDS.values():
+        for form, text in command.usage:
+            first, *rest = text.split("\n")
+            lines.append(f"  {form:18s} {first}")
+            lines += [f"  {'':18s} {more}" for more in rest]
+    return "\n".join(lines) + "\n\n" + EXAMPLES
+
+
+USAGE = usage()
+
+
 def _help(argv: Sequence[str]) -> int:
     if not argv:
         print(USAGE)
         return 0
-    if argv[0] == "train":
-        from lvmarl.training.config import TrainConfig
-
-        cls = TrainConfig
-    elif argv[0] == "eval":
-        from lvmarl.training.evaluate import EvalConfig
-
-        cls = EvalConfig
-    elif argv[0] in ("plot", "report"):
-        from lvmarl.analysis import commands
-
-        cls = commands.PlotConfig if argv[0] == "plot" else commands.ReportConfig
-    elif argv[0] == "sweep":
-        from lvmarl.sweep import SweepConfig
-
-        cls = SweepConfig
-    elif argv[0] == "experiment":
-        from lvmarl.experiments import ExperimentConfig
-
-        cls = ExperimentConfig
-    elif argv[0] == "tune":
-        from lvmarl.tune import TuneConfig
-
-        cls = TuneConfig
-    elif argv[0] == "results":
-        from lvmarl.analysis.results_page import ResultsConfig
-
-        cls = ResultsConfig
-    elif argv[0] == "theory" and len(argv) > 1 and argv[1] in ("prop1", "converge"):
-        from lvmarl.theory import commands
-
-        cls = commands.Prop1Config if argv[1] == "prop1" else commands.ConvergeConfig
-    else:
-        return _error(
-            f"no help for {' '.join(argv)!r}; try: train, eval, sweep, plot, report, theory prop1, "
-            "theory converge, experiment, results, tune"
-        )
-    for key, default, text in describe(cls):
+    topic = HELP_TOPICS.get(" ".join(argv[:2])) or HELP_TOPICS.get(argv[0])
+    if topic is None:
+        return _error(f"no help for {' '.join(argv)!r}; try: {', '.join(HELP_TOPICS)}")
+    for key, default, text in describe(topic.keys()):
         print(f"  {key:24s} {default:28s} {text}")
-    if cls.__name__ == "TrainConfig":
-        print(f"  {'config':24s} {'':28s} a config.yaml to start from (replays a run)")
-        print(f"  {'resume':24s} {'':28s} a run folder to continue from its latest checkpoint")
-        print(f"  {'checkpoint':24s} {'':28s} with resume: the iteration of an older checkpoint")
-    if cls.__name__ == "ExperimentConfig":
-        print("  lvmarl experiment list: the experiments (NAME), their grids and budgets")
-    if cls.__name__ == "TuneConfig":
-        print(
-            "  and every key of lvmarl help train: one value (fixed), choices to search "
-            "(clip=0.1,0.2; hidden=[64],[128]), a range (lr=1e-4:1e-3:log, n_envs=10:40), or keys "
-            "tied to one value (ppo_epochs+critic_epochs=5,10); lvmarl tune list: named spaces"
-        )
-    if cls.__name__ == "SweepConfig":
-        print(
-            "  and every key of lvmarl help train: one value, or several to sweep (a comma list; "
-            "for hidden and weight_clip bracketed values: hidden=[64,64],[128,128])"
-        )
+    for line in topic.notes:
+        print(line)
     return 0
 
 
@@ -437,30 +552,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(USAGE)
         return 0 if argv else 2
     command, rest = argv[0], argv[1:]
-    if command == "train":
-        return _train(rest)
-    if command == "eval":
-        return _eval(rest)
-    if command == "sweep":
-        return _sweep(rest)
-    if command == "theory":
-        return _theory(rest)
-    if command == "tune":
-        return _tune(rest)
-    if command in ("plot", "report"):
-        return _analysis(command, rest)
-    if command == "experiment":
-        return _experiment(rest)
-    if command == "results":
-        return _results(rest)
-    if command == "list":
-        return _list()
-    if command == "help":
-        return _help(rest)
-    return _error(
-        f"unknown command {command!r}; valid choices: train, eval, theory, list, help, sweep, "
-        "plot, report, experiment, results, tune"
-    )
+    if command not in COMMANDS:
+        return _error(f"unknown command {command!r}; valid choices: {', '.join(COMMANDS)}")
+    return COMMANDS[command].run(rest)
 
 
 if __name__ == "__main__":
