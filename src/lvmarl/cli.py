@@ -13,6 +13,7 @@ interrupted (a checkpoint is written; ``resume=`` continues).
 
 from __future__ import annotations
 
+import importlib
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields
@@ -339,52 +340,9 @@ def _list() -> int:
     return 0
 
 
-def _train_keys():
-    from lvmarl.training.config import TrainConfig
-
-    return TrainConfig
-
-
-def _eval_keys():
-    from lvmarl.training.evaluate import EvalConfig
-
-    return EvalConfig
-
-
-def _sweep_keys():
-    from lvmarl.sweep import SweepConfig
-
-    return SweepConfig
-
-
-def _tune_keys():
-    from lvmarl.tune import TuneConfig
-
-    return TuneConfig
-
-
-def _analysis_keys(command: str):
-    from lvmarl.analysis import commands
-
-    return commands.PlotConfig if command == "plot" else commands.ReportConfig
-
-
-def _experiment_keys():
-    from lvmarl.experiments import ExperimentConfig
-
-    return ExperimentConfig
-
-
-def _results_keys():
-    from lvmarl.analysis.results_page import ResultsConfig
-
-    return ResultsConfig
-
-
-def _theory_keys(command: str):
-    from lvmarl.theory import commands
-
-    return commands.Prop1Config if command == "prop1" else commands.ConvergeConfig
+def _keys(module: str, name: str) -> type:
+    """The configuration class ``module.name``, imported only when help asks for it."""
+    return getattr(importlib.import_module(module), name)
 
 
 ANY_TRAIN_KEY = "  and every key of lvmarl help train: "
@@ -405,7 +363,8 @@ class Command:
 
 
 def _theory_help(command: str) -> Command:
-    return Command(_theory, (), partial(_theory_keys, command), f"theory {command}")
+    name = "Prop1Config" if command == "prop1" else "ConvergeConfig"
+    return Command(_theory, (), partial(_keys, "lvmarl.theory.commands", name), f"theory {command}")
 
 
 # The one table of the commands: dispatch, usage, help and the errors all read it.
@@ -416,7 +375,7 @@ COMMANDS: dict[str, Command] = {
             ("train", "train an algorithm on a task (default: clip_happo on mpe/simple_spread)"),
             ("train resume=DIR", "continue an interrupted run from its latest checkpoint"),
         ),
-        _train_keys,
+        partial(_keys, "lvmarl.training.config", "TrainConfig"),
         notes=(
             f"  {'config':24s} {'':28s} a config.yaml to start from (replays a run)",
             f"  {'resume':24s} {'':28s} a run folder to continue from its latest checkpoint",
@@ -431,7 +390,7 @@ COMMANDS: dict[str, Command] = {
                 "evaluate a run's saved policies (render=true: an animation of an episode)",
             ),
         ),
-        _eval_keys,
+        partial(_keys, "lvmarl.training.evaluate", "EvalConfig"),
     ),
     "sweep": Command(
         _sweep,
@@ -442,7 +401,7 @@ COMMANDS: dict[str, Command] = {
                 "one run folder each; again: skip finished, resume interrupted, retry failed",
             ),
         ),
-        _sweep_keys,
+        partial(_keys, "lvmarl.sweep", "SweepConfig"),
         notes=(
             ANY_TRAIN_KEY + "one value, or several to sweep (a comma list; for hidden and "
             "weight_clip bracketed values: hidden=[64,64],[128,128])",
@@ -458,7 +417,7 @@ COMMANDS: dict[str, Command] = {
             ),
             ("tune list", "the named search spaces"),
         ),
-        _tune_keys,
+        partial(_keys, "lvmarl.tune", "TuneConfig"),
         notes=(
             ANY_TRAIN_KEY + "one value (fixed), choices to search (clip=0.1,0.2; "
             "hidden=[64],[128]), a range (lr=1e-4:1e-3:log, n_envs=10:40), or keys tied to one "
@@ -475,12 +434,12 @@ COMMANDS: dict[str, Command] = {
     "plot": Command(
         partial(_analysis, "plot"),
         (("plot SOURCE", "learning curves (IQM, bootstrap CIs) of the runs under SOURCE"),),
-        partial(_analysis_keys, "plot"),
+        partial(_keys, "lvmarl.analysis.commands", "PlotConfig"),
     ),
     "report": Command(
         partial(_analysis, "report"),
         (("report SOURCE", "figures, tables, one HTML page and a marl-eval JSON of those runs"),),
-        partial(_analysis_keys, "report"),
+        partial(_keys, "lvmarl.analysis.commands", "ReportConfig"),
     ),
     "experiment": Command(
         _experiment,
@@ -492,7 +451,7 @@ COMMANDS: dict[str, Command] = {
             ),
             ("experiment list", "the named experiments, their grids and budgets"),
         ),
-        _experiment_keys,
+        partial(_keys, "lvmarl.experiments", "ExperimentConfig"),
         notes=("  lvmarl experiment list: the experiments (NAME), their grids and budgets",),
     ),
     "results": Command(
@@ -504,7 +463,7 @@ COMMANDS: dict[str, Command] = {
                 "budget=cpu experiments (runs=DIR: reduce their finished panels first)",
             ),
         ),
-        _results_keys,
+        partial(_keys, "lvmarl.analysis.results_page", "ResultsConfig"),
     ),
     "list": Command(lambda argv: _list(), (("list", "the algorithms and environments"),)),
     "help": Command(
