@@ -148,9 +148,14 @@ STYLES = ("-", "--", ":", "-.")
 
 
 def _label_keys(runs: list[dict]) -> list[str]:
-    """The run keys besides algo that differ between ``runs`` (n_envs, fixed_order, ...)."""
+    """The run keys that tell runs of one algorithm apart (n_envs, fixed_order, ...)."""
     keys = ("n_envs", "fixed_order", "share_actor")
-    return [k for k in keys if len({str(r.get(k)) for r in runs}) > 1]
+    algos = {str(r["algo"]) for r in runs}
+    return [
+        k
+        for k in keys
+        if any(len({str(r.get(k)) for r in runs if str(r["algo"]) == a}) > 1 for a in algos)
+    ]
 
 
 def _draw_curves(claim: Claim, evidence: Evidence, fig) -> None:
