@@ -379,10 +379,9 @@ class ExperimentConfig:
     gpus: float = field(0.0, "ray: GPUs reserved for each run", min=0.0)
 
     def validate(self) -> None:
-        if self.backend != "ray":
-            for key, default in (("address", ""), ("cpus", 1.0), ("gpus", 0.0)):
-                if getattr(self, key) != default:
-                    raise ValueError(f"{key} applies to backend=ray, not to backend={self.backend}")
+        from lvmarl.sweep.plan import check_ray_keys
+
+        check_ray_keys(self)
 
 
 SWEEP_OPTIONS = ("backend", "address", "workers", "retries", "cpus", "gpus")

@@ -44,10 +44,16 @@ class SweepConfig:
     def validate(self) -> None:
         if not self.out.strip():
             raise ValueError("sweep needs out=DIR, the folder that holds its runs")
-        if self.backend != "ray":
-            for key, default in (("address", ""), ("cpus", 1.0), ("gpus", 0.0)):
-                if getattr(self, key) != default:
-                    raise ValueError(f"{key} applies to backend=ray, not to backend={self.backend}")
+        check_ray_keys(self)
+
+
+def check_ray_keys(config) -> None:
+    """Refuse the Ray-only keys (address, cpus, gpus) away from their defaults unless
+    ``config.backend`` is ray: one rule for sweeps, experiments and studies."""
+    if config.backend != "ray":
+        for key, default in (("address", ""), ("cpus", 1.0), ("gpus", 0.0)):
+            if getattr(config, key) != default:
+                raise ValueError(f"{key} applies to backend=ray, not to backend={config.backend}")
 
 
 SWEEP_KEYS = tuple(f.name for f in fields(SweepConfig))

@@ -84,10 +84,9 @@ class TuneConfig:
     study: str = field("", "the study's name in its storage (default: the name of out)")
 
     def validate(self) -> None:
-        if self.backend != "ray":
-            for key, default in (("address", ""), ("cpus", 1.0), ("gpus", 0.0)):
-                if getattr(self, key) != default:
-                    raise ValueError(f"{key} applies to backend=ray, not to backend={self.backend}")
+        from lvmarl.sweep.plan import check_ray_keys
+
+        check_ray_keys(self)
 
 
 TUNE_KEYS = tuple(f.name for f in fields(TuneConfig))
