@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 
 from lvmarl.algorithms.metrics import UpdateMetrics, by_order, reduce_updates
-from lvmarl.algorithms.minibatches import run_epochs
+from lvmarl.algorithms.minibatches import permutation, run_epochs
 from lvmarl.algorithms.registry import AlgorithmSpec, WeightKind
 from lvmarl.algorithms.types import (
     ActorBatch,
@@ -292,7 +292,7 @@ def interleaved_update(
         if count == 1:
             indices = jnp.arange(batch_size)[None]
         else:
-            indices = jax.random.permutation(epoch_key, batch_size).reshape(count, -1)
+            indices = permutation(epoch_key, batch_size).reshape(count, -1)
         return jax.lax.scan(one_minibatch, carry, indices)
 
     (shared_params, shared_opt), metrics = jax.lax.scan(
