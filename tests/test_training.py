@@ -477,3 +477,21 @@ def test_fp_state_one_critic_valued_per_agent():
     _, values = learner._values(states[-1], rollout_state.observation)
     assert values.shape == (config.n_envs, n)
     assert np.all(np.std(np.asarray(values), axis=-1) > 0)  # agent-specific values
+
+
+def test_one_chunk_program_serves_shorter_chunks():
+    """``compile_chunks``: the program of up to 3 iterations, asked for 2, ends where the
+    program of exactly 2 iterations ends, every state and metric the same bits, and its
+    metrics past the count are zeros."""
+    config = build(TrainConfig, dict(TINY, algo=BASE_ALGO, env="mpe/simple_spread", seeds=2))
+    learner = Learner(config, make_task(config))
+    keys = jax.numpy.stack([jax.random.PRNGKey(s) for s in range(2)])
+    states, rollouts = learner.init_seeds(keys), learner.init_rollout_seeds(keys)
+    exact = learner.compile_chunk(states, rollouts, 2)(states, rollouts)
+    upto = learner.compile_chunks(states, rollouts, 3)(states, rollouts, np.int32(2))
+    exact, upto = jax.device_get(exact), jax.device_get(upto)
+    jax.tree.map(np.testing.assert_array_equal, exact[:2], upto[:2])
+    trimmed = jax.tree.map(lambda m: m[:, :2], upto[2])
+    jax.tree.map(np.testing.assert_array_equal, exact[2], trimmed)
+    for leaf in jax.tree.leaves(upto[2]):
+        assert not np.any(leaf[:, 2:])

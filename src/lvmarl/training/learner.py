@@ -618,9 +618,20 @@ class Learner:
         """``update`` for every seed: states [S, ...], trajectories [S, T, E, ...]."""
         return map_leading(self.update, (states, trajectories), self.update_seed_batch)
 
-    def run_chunk(self, states: LearnerState, rollout_states: RolloutState, iterations: int):
+    def run_chunk(
+        self,
+        states: LearnerState,
+        rollout_states: RolloutState,
+        iterations: int,
+        count: jax.Array | None = None,
+    ):
         """``iterations`` iterations of every seed [S, ...] of a JAX task; metrics
         [S, iterations, ...].
+
+        count: a traced int32 ≤ ``iterations``: only the first ``count`` iterations run (a
+        loop with a dynamic trip count), and the metrics past them are zeros. One compiled
+        program then serves every chunk of up to ``iterations`` iterations, the shorter last
+        chunk of a run included, with the same numbers as the program of that length.
 
         Each iteration maps ``iteration`` (rollout, then update) over the seeds,
         ``update_seed_batch`` at a time: on a CPU one seed after another, so that only one
@@ -629,15 +640,29 @@ class Learner:
         CPU").
         """
 
-        def one_iteration(carry, _):
+        def one_iteration(carry):
             states, rollout_states, metrics = map_leading(
                 self.iteration, carry, self.update_seed_batch
             )
             return (states, rollout_states), metrics
 
-        (states, rollout_states), metrics = jax.lax.scan(
-            one_iteration, (states, rollout_states), None, length=iterations
-        )
+        carry = (states, rollout_states)
+        if count is None:
+            carry, metrics = jax.lax.scan(
+                lambda carry, _: one_iteration(carry), carry, None, length=iterations
+            )
+        else:
+            shapes = jax.eval_shape(lambda c: one_iteration(c)[1], carry)
+            buffer = jax.tree.map(lambda s: jnp.zeros((iterations,) + s.shape, s.dtype), shapes)
+
+            def body(index, loop):
+                carry, buffer = loop
+                carry, metrics = one_iteration(carry)
+                buffer = jax.tree.map(lambda b, m: b.at[index].set(m), buffer, metrics)
+                return carry, buffer
+
+            carry, metrics = jax.lax.fori_loop(0, count, body, (carry, buffer))
+        states, rollout_states = carry
         return states, rollout_states, jax.tree.map(lambda m: jnp.swapaxes(m, 0, 1), metrics)
 
     def compile_chunk(self, states: LearnerState, rollout_states: RolloutState, iterations: int):
@@ -649,6 +674,19 @@ class Learner:
             return self.run_chunk(states, rollout_states, iterations)
 
         return compile_program(self.programs, f"chunk{iterations}", chunk, states, rollout_states)
+
+    def compile_chunks(self, states: LearnerState, rollout_states: RolloutState, iterations: int):
+        """Compile one program for chunks of 1 to ``iterations`` iterations: (states,
+        rollout_states, count) -> ``run_chunk`` with that ``count`` (an int32 array), metrics
+        [S, iterations, ...] of which the first ``count`` iterations are real. A run whose
+        last chunk is shorter compiles once instead of twice."""
+
+        def chunk(states, rollout_states, count):
+            return self.run_chunk(states, rollout_states, iterations, count)
+
+        count = jnp.asarray(iterations, jnp.int32)
+        name = f"chunks{iterations}"
+        return compile_program(self.programs, name, chunk, states, rollout_states, count)
 
     def compile_update(self, states: LearnerState, trajectories: Transition):
         """Compile ``update_seeds`` for trajectories of the given shapes (host tasks); the input

@@ -147,10 +147,9 @@ class JaxBackend:
     def __init__(self, learner: Learner, keys: jax.Array, chunk_sizes: list[int], eval_key):
         self.states = learner.init_seeds(keys)
         self.rollouts = learner.init_rollout_seeds(keys)
-        self.compiled = {
-            n: learner.compile_chunk(self.states, self.rollouts, n)
-            for n in sorted(set(chunk_sizes))
-        }
+        # one program for every chunk: the last one may be shorter
+        self._chunk_size = max(chunk_sizes)
+        self._chunks = learner.compile_chunks(self.states, self.rollouts, self._chunk_size)
         self._outcomes = learner.reports_outcomes
         self._evaluate = learner.compile_evaluate(self.states, keys, outcomes=self._outcomes)
         self._eval_key = eval_key
@@ -185,8 +184,10 @@ class JaxBackend:
         return _seed_finite(self.states)
 
     def run(self, iterations: int) -> UpdateMetrics:
-        self.states, self.rollouts, metrics = self.compiled[iterations](self.states, self.rollouts)
-        return jax.device_get(metrics)
+        count = np.int32(iterations)
+        self.states, self.rollouts, metrics = self._chunks(self.states, self.rollouts, count)
+        # [S, chunk size, ...] -> the [S, iterations, ...] that ran
+        return jax.tree.map(lambda m: m[:, :iterations], jax.device_get(metrics))
 
     def evaluate(self, index: int) -> np.ndarray:
         keys = jax.random.split(jax.random.fold_in(self._eval_key, index), self._seeds)
