@@ -207,6 +207,7 @@ def main() -> None:
         help="compile every algorithm and setting in this one process and time their chunks "
         "in turns (no peak memory per measurement)",
     )
+    parser.add_argument("--out", type=Path, help="write the JSON here as well")
     parser.add_argument("--one", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.side_by_side and args.end_to_end:
@@ -222,20 +223,24 @@ def main() -> None:
         results = in_subprocesses(args)
     import jax
 
-    print(
-        json.dumps(
-            {
-                "machine": {
-                    "cpus": os.cpu_count(),
-                    "platform": platform.platform(),
-                    "backend": jax.default_backend(),
-                    "jax": jax.__version__,
-                },
-                "results": results,
-            },
-            indent=2,
-        )
-    )
+    sys.path.insert(0, str(Path(__file__).parent))
+    from provenance import header
+
+    result = {
+        **header("throughput"),
+        "machine": {
+            "cpus": os.cpu_count(),
+            "platform": platform.platform(),
+            "backend": jax.default_backend(),
+            "jax": jax.__version__,
+        },
+        "results": results,
+    }
+    text = json.dumps(result, indent=2)
+    print(text)
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text + "\n")
 
 
 if __name__ == "__main__":

@@ -1,0 +1,127 @@
+"""Where one training iteration's time goes, phase by phase, written as JSON.
+
+Each phase of one seed's iteration is compiled on its own and timed on the same inputs:
+
+- ``rollout``: ``rollout_len`` steps of the JAX task's environments under the policies;
+- ``advantages``: the critics' values of the trajectory and its successors, and GAE;
+- ``actors``: the algorithm's scheme over all actors (epochs x minibatches, its diagnostics);
+- ``critics``: the critics' epochs x minibatches;
+- ``update``: all of the update (values, GAE, actors, critics, metrics) as one program;
+- ``iteration``: rollout then update, as one program (what a chunk repeats).
+
+A phase's time is the median of ``--repeats`` calls, each waited for. The phases compiled apart
+are not fused with their neighbours, so their sum can differ a little from ``iteration``.
+The default settings are those of ``benchmarks/peer.py`` (JaxMARL's IPPO on MPE simple_spread);
+``--keys`` overrides any of them.
+
+    python benchmarks/phases.py [--algos mappo,ippo,ippo-shared] [--repeats 20]
+        [--keys n_envs=16,rollout_len=128] [--out FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).parent))
+from peer import LVMARL_KEYS, VARIANTS  # noqa: E402
+from provenance import header  # noqa: E402
+
+
+def _median_seconds(fn, args, repeats: int) -> float:
+    import jax
+
+    jax.block_until_ready(fn(*args))  # first call: allocation
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def measure(variant: str, keys: dict, repeats: int) -> dict:
+    """Each phase of ``variant``'s first iteration (fresh state), in milliseconds."""
+    import jax
+
+    from lvmarl.config import build
+    from lvmarl.envs import make
+    from lvmarl.training.config import TrainConfig
+    from lvmarl.training.learner import Learner
+
+    values = {**LVMARL_KEYS, **VARIANTS[variant], **keys}
+    values = {k: v for k, v in values.items() if k not in ("seeds", "compile_cache")}
+    values["total_steps"] = int(values["n_envs"]) * int(values["rollout_len"]) * 10
+    config = build(TrainConfig, values)
+    task = make(config.env, action_space=config.action_space, episode_length=config.episode_length)
+    learner = Learner(config, task)
+    key = jax.random.PRNGKey(0)
+    state = learner.init(key)
+    rollout_state = learner.init_rollout(key)
+    _, trajectory = jax.jit(learner.rollout)(state, rollout_state)
+    critic_outputs, values_, advantages, returns = jax.jit(learner.advantages)(state, trajectory)
+
+    def actors(state, trajectory, advantages):
+        data = learner._actor_data(trajectory, advantages)
+        order = jax.numpy.arange(learner.num_agents)
+        return learner.actor_scheme(
+            state.actor_params, state.actor_opt_state, data, order, state.key, 1e-3
+        )
+
+    def critics(state, trajectory, critic_outputs, returns):
+        batch = learner.critic_batch(trajectory, critic_outputs, returns)
+        return learner._critic_update(state, batch, state.key, 1e-3)
+
+    agent_advantages = jax.numpy.broadcast_to(
+        advantages, values_.shape[:-1] + (learner.num_agents,)
+    )
+    phases = {
+        "rollout": (learner.rollout, (state, rollout_state)),
+        "advantages": (learner.advantages, (state, trajectory)),
+        "actors": (actors, (state, trajectory, agent_advantages)),
+        "critics": (critics, (state, trajectory, critic_outputs, returns)),
+        "update": (learner.update, (state, trajectory)),
+        "iteration": (learner.iteration, (state, rollout_state)),
+    }
+    result = {"variant": variant, "keys": {**VARIANTS[variant], **keys}}
+    compile_seconds = {}
+    for name, (fn, args) in phases.items():
+        start = time.perf_counter()
+        compiled = jax.jit(fn).lower(*args).compile()
+        compile_seconds[name] = round(time.perf_counter() - start, 2)
+        result[f"{name}_ms"] = round(1000 * _median_seconds(compiled, args, repeats), 2)
+    result["compile_seconds"] = compile_seconds
+    result["env_steps_per_iteration"] = config.batch_size
+    return result
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--algos", default="mappo,ippo,ippo-shared", help="peer.py's variants")
+    parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--keys", default="", help="k=v,k=v overrides of the settings")
+    parser.add_argument("--out", type=Path)
+    args = parser.parse_args()
+    keys = dict(item.split("=", 1) for item in args.keys.split(",") if item)
+    rows = []
+    for variant in args.algos.split(","):
+        rows.append(measure(variant, keys, args.repeats))
+        print(json.dumps(rows[-1]), file=sys.stderr)
+    result = {
+        **header("phases"),
+        "settings": LVMARL_KEYS,
+        "phases": rows,
+    }
+    text = json.dumps(result, indent=1)
+    print(text)
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(text + "\n")
+
+
+if __name__ == "__main__":
+    main()
