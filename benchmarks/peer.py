@@ -105,8 +105,9 @@ def peer_config(script: Path, steps: int, epochs: int | None = None) -> dict:
 
 def peer_once(script: Path, steps: int, epochs: int | None = None) -> dict:
     """In this process: import the peer's script, compile its training program for one seed
-    ahead of time, then run it once. ``epochs=0``: the rollouts and GAE alone (its phases
-    cannot be compiled apart; the update's time is the difference)."""
+    ahead of time, then run it once. ``epochs``: the number of update epochs instead of the
+    yaml's (its phases cannot be compiled apart: with 1 epoch and with 4, the difference is 3
+    epochs' time, and the rest is the rollouts and GAE)."""
     import importlib.util
 
     import jax
@@ -183,7 +184,7 @@ def main() -> None:
     parser.add_argument(
         "--peer-phases",
         action="store_true",
-        help="also run the peer with 0 update epochs (its rollouts and GAE alone)",
+        help="also run the peer with 1 update epoch (to split its rollouts from its update)",
     )
     parser.add_argument("--one-peer", type=Path, help=argparse.SUPPRESS)
     parser.add_argument("--peer-epochs", type=int, help=argparse.SUPPRESS)
@@ -198,7 +199,7 @@ def main() -> None:
     runs = []
     for repeat in range(args.repeats):
         if args.peer_script:
-            for epochs in (None, 0) if args.peer_phases else (None,):
+            for epochs in (None, 1) if args.peer_phases else (None,):
                 script = args.peer_script.resolve()
                 runs.append(run_peer(args.peer_python, script, args.steps, epochs))
                 print(json.dumps({"repeat": repeat, **runs[-1]}), file=sys.stderr)
@@ -210,6 +211,9 @@ def main() -> None:
         "lvmarl_keys": LVMARL_KEYS,
         "variants": {v: VARIANTS[v] for v in variants},
         "steps": args.steps,
+        "peer_epochs": peer_config(args.peer_script, args.steps)["UPDATE_EPOCHS"]
+        if args.peer_script
+        else None,
         "runs": runs,
         "medians": summarize(runs),
     }
