@@ -38,7 +38,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
-from provenance import header  # noqa: E402
+from provenance import header, publish  # noqa: E402
 
 # the peer's ippo_ff_mpe.yaml in lvmarl's keys; lvmarl's own defaults for the rest (LayerNorm on
 # the inputs, value normalization, its learning rates and clips)
@@ -217,11 +217,7 @@ def main() -> None:
         "runs": runs,
         "medians": summarize(runs),
     }
-    text = json.dumps(result, indent=1)
-    print(text)
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text + "\n")
+    publish(result, args.out)
 
 
 if __name__ == "__main__":

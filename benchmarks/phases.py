@@ -29,7 +29,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
 from peer import LVMARL_KEYS, VARIANTS  # noqa: E402
-from provenance import header  # noqa: E402
+from provenance import header, publish  # noqa: E402
 
 
 def _median_seconds(fn, args, repeats: int) -> float:
@@ -116,11 +116,7 @@ def main() -> None:
         "settings": LVMARL_KEYS,
         "phases": rows,
     }
-    text = json.dumps(result, indent=1)
-    print(text)
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text + "\n")
+    publish(result, args.out)
 
 
 if __name__ == "__main__":

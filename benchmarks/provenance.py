@@ -4,6 +4,7 @@ machine, and the commit of the lvmarl source that was measured."""
 from __future__ import annotations
 
 import datetime
+import json
 import os
 import platform
 import subprocess
@@ -38,3 +39,12 @@ def header(benchmark: str) -> dict:
         "command": " ".join(["python", *sys.argv]),
         "lvmarl_commit": lvmarl_commit(),
     }
+
+
+def publish(result: dict, out: Path | None, indent: int = 1) -> None:
+    """Print ``result`` as JSON, and write it to ``out`` as well when given."""
+    text = json.dumps(result, indent=indent)
+    print(text)
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(text + "\n")

@@ -224,7 +224,7 @@ def main() -> None:
     import jax
 
     sys.path.insert(0, str(Path(__file__).parent))
-    from provenance import header
+    from provenance import header, publish
 
     result = {
         **header("throughput"),
@@ -236,11 +236,7 @@ def main() -> None:
         },
         "results": results,
     }
-    text = json.dumps(result, indent=2)
-    print(text)
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(text + "\n")
+    publish(result, args.out, indent=2)
 
 
 if __name__ == "__main__":
