@@ -133,7 +133,7 @@ def test_a_second_run_traces_nothing_and_repeats_the_first(tmp_path, store_on, m
     for out in runs:
         config = build(TrainConfig, dict(values, out=str(out)))
         train(config, Path(out), store_programs=out.name != "without")
-    assert sorted(exported) == ["chunk2", "evaluate", "init", "init_rollout"]
+    assert sorted(exported) == ["chunks2", "evaluate", "init", "init_rollout"]
     first, second, without = ((out / "metrics.csv").read_text() for out in runs)
     assert first == second == without
 
