@@ -148,8 +148,7 @@ class JaxBackend:
         self.states = learner.init_seeds(keys)
         self.rollouts = learner.init_rollout_seeds(keys)
         # one program for every chunk: the last one may be shorter
-        self._chunk_size = max(chunk_sizes)
-        self._chunks = learner.compile_chunks(self.states, self.rollouts, self._chunk_size)
+        self._chunks = learner.compile_chunks(self.states, self.rollouts, max(chunk_sizes))
         self._outcomes = learner.reports_outcomes
         self._evaluate = learner.compile_evaluate(self.states, keys, outcomes=self._outcomes)
         self._eval_key = eval_key
