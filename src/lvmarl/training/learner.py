@@ -652,12 +652,14 @@ class Learner:
                 lambda carry, _: one_iteration(carry), carry, None, length=iterations
             )
         else:
-            shapes = jax.eval_shape(lambda c: one_iteration(c)[1], carry)
+            # traced once: the metrics' shapes and the loop's body come from the same trace
+            traced = jax.jit(one_iteration)
+            shapes = jax.eval_shape(traced, carry)[1]
             buffer = jax.tree.map(lambda s: jnp.zeros((iterations,) + s.shape, s.dtype), shapes)
 
             def body(index, loop):
                 carry, buffer = loop
-                carry, metrics = one_iteration(carry)
+                carry, metrics = traced(carry)
                 buffer = jax.tree.map(lambda b, m: b.at[index].set(m), buffer, metrics)
                 return carry, buffer
 
