@@ -652,14 +652,12 @@ class Learner:
                 lambda carry, _: one_iteration(carry), carry, None, length=iterations
             )
         else:
-            # traced once: the metrics' shapes and the loop's body come from the same trace
-            traced = jax.jit(one_iteration)
-            shapes = jax.eval_shape(traced, carry)[1]
+            shapes = jax.eval_shape(lambda c: one_iteration(c)[1], carry)
             buffer = jax.tree.map(lambda s: jnp.zeros((iterations,) + s.shape, s.dtype), shapes)
 
             def body(index, loop):
                 carry, buffer = loop
-                carry, metrics = traced(carry)
+                carry, metrics = one_iteration(carry)
                 buffer = jax.tree.map(lambda b, m: b.at[index].set(m), buffer, metrics)
                 return carry, buffer
 
