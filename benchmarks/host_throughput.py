@@ -28,7 +28,7 @@ import time
 def random_rate(task, n_envs: int, steps: int, workers: int) -> float:
     import numpy as np
 
-    from lvmarl.envs.vector import HostVector
+    from lvmarl.rollout.host_vector import HostVector
 
     rng = np.random.default_rng(0)
     mask = task.agent_action_mask
@@ -44,10 +44,10 @@ def random_rate(task, n_envs: int, steps: int, workers: int) -> float:
 def measure(env: str, algo: str, iterations: int, workers: int, overrides: dict) -> dict:
     import jax
 
-    from lvmarl.config import build
-    from lvmarl.training.config import TrainConfig, preset_for
+    from lvmarl.config.engine import build
+    from lvmarl.config.train import TrainConfig, make_task, preset_for
+    from lvmarl.training.backends import HostBackend
     from lvmarl.training.learner import Learner
-    from lvmarl.training.loop import HostBackend, make_task
 
     values = dict(preset_for(algo, env), algo=algo, env=env, env_workers=workers, **overrides)
     values["total_steps"] = values.get("n_envs", 20) * values.get("rollout_len", 200)

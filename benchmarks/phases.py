@@ -48,9 +48,10 @@ def measure(variant: str, keys: dict, repeats: int) -> dict:
     """Each phase of ``variant``'s first iteration (fresh state), in milliseconds."""
     import jax
 
-    from lvmarl.config import build
+    from lvmarl.algorithms.critic import train_critics
+    from lvmarl.config.engine import build
+    from lvmarl.config.train import TrainConfig
     from lvmarl.envs import make
-    from lvmarl.training.config import TrainConfig
     from lvmarl.training.learner import Learner
 
     values = {**LVMARL_KEYS, **VARIANTS[variant], **keys}
@@ -74,7 +75,16 @@ def measure(variant: str, keys: dict, repeats: int) -> dict:
 
     def critics(state, trajectory, critic_outputs, returns):
         batch = learner.critic_batch(trajectory, critic_outputs, returns)
-        return learner._critic_update(state, batch, state.key, 1e-3)
+        return train_critics(
+            learner.critic_step,
+            state.critic_params,
+            state.critic_opt_state,
+            state.value_norm,
+            batch,
+            state.key,
+            1e-3,
+            learner.agent_batch,
+        )
 
     agent_advantages = jax.numpy.broadcast_to(
         advantages, values_.shape[:-1] + (learner.num_agents,)

@@ -126,10 +126,10 @@ def _roofline(samples: int, sizes: list[int], epochs: int, repeats: int) -> floa
 def _learner(name: str, algo: str, n_envs: int, rollout_len: int, preset: bool, store: str):
     """The task's learner for one iteration, its programs kept in ``store`` (a folder for the
     persistent compilation cache and the program store)."""
-    from lvmarl.training import compile_cache
-    from lvmarl.training.config import make_config
+    from lvmarl.config.train import make_config
+    from lvmarl.runs import compile_cache
+    from lvmarl.runs.program_store import FOLDER_NAME, ProgramStore
     from lvmarl.training.learner import Learner
-    from lvmarl.training.program_store import FOLDER_NAME, ProgramStore
 
     env = name if "/" in name else "mpe/simple_spread"
     if preset:
@@ -161,7 +161,7 @@ def _learner(name: str, algo: str, n_envs: int, rollout_len: int, preset: bool, 
 
 def _host_rollout(task, learner, keys):
     """One seed's host environments (created, not timed: building MuJoCo models is no compile)."""
-    from lvmarl.training.host import HostRollout
+    from lvmarl.rollout.host_rollout import HostRollout
 
     return HostRollout(task, learner, [0], keys, workers=0)
 
@@ -214,6 +214,7 @@ def measure(
     MPE paper setting."""
     import jax
 
+    from lvmarl.algorithms.critic import train_critics
     from lvmarl.envs.host import is_host
 
     config, task, learner = _learner(name, algo, n_envs, rollout_len, preset, store)
@@ -253,7 +254,16 @@ def measure(
         critic_outputs, _, _, returns = learner.advantages(state, trajectory)
         batch = learner.critic_batch(trajectory, critic_outputs, returns)
         _, critic_lr = learner._learning_rates(state.iteration)
-        return learner._critic_update(state, batch, jax.random.PRNGKey(1), critic_lr)
+        return train_critics(
+            learner.critic_step,
+            state.critic_params,
+            state.critic_opt_state,
+            state.value_norm,
+            batch,
+            jax.random.PRNGKey(1),
+            critic_lr,
+            learner.agent_batch,
+        )
 
     critic = jax.jit(critic_only)
     t_values = _timed(advantages, state, trajectory, repeats=repeats)

@@ -58,9 +58,9 @@ def prepare(algo: str, setting: str, iterations: int, env: str) -> Prepared:
     allocation)."""
     import jax
 
-    from lvmarl.config import build
+    from lvmarl.config.engine import build
+    from lvmarl.config.train import TrainConfig
     from lvmarl.envs import make
-    from lvmarl.training.config import TrainConfig
     from lvmarl.training.learner import Learner
 
     values = dict(SETTINGS[setting], algo=algo, env=env, hidden="128,128", ppo_epochs=5)

@@ -63,8 +63,8 @@ def main() -> None:
 
     from lvmarl.algorithms import trpo
     from lvmarl.algorithms.types import ActorBatch
+    from lvmarl.config.train import make_config
     from lvmarl.networks.mlp import Actor
-    from lvmarl.training.config import make_config
 
     # the TRPO settings of an hatrpo run (the reference's); cg_iters is varied below
     config = make_config(algo="hatrpo", progress=False)

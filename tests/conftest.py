@@ -50,7 +50,7 @@ if not os.environ.get("JAX_COMPILATION_CACHE_DIR") and not jax.config.jax_compil
     jax.config.update("jax_compilation_cache_dir", os.environ[_SESSION_CACHE])
 
 # Tests patch lvmarl's functions, which the program store's key cannot see
-# (training/program_store.py); its own tests turn it back on.
+# (runs/program_store.py); its own tests turn it back on.
 os.environ["LVMARL_PROGRAM_STORE"] = "off"
 
 

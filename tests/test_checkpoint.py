@@ -22,12 +22,15 @@ from PIL import Image
 
 import lvmarl
 from lvmarl import cli
-from lvmarl.config import build
-from lvmarl.training import loop
-from lvmarl.training.checkpoint import CheckpointError, Checkpoints, config_digest
-from lvmarl.training.config import TrainConfig
+from lvmarl.config.engine import build
+from lvmarl.config.train import TrainConfig, make_task
+from lvmarl.runs.checkpoint import CheckpointError, Checkpoints, config_digest
+from lvmarl.runs.run_folder import load_run_config
+from lvmarl.training import backends
+from lvmarl.training.backends import state_shapes
 from lvmarl.training.learner import Learner
-from lvmarl.training.loop import load_run_config, make_task, seed_keys, state_shapes, train
+from lvmarl.training.loop import train
+from lvmarl.training.seeds import seed_keys
 
 TINY = dict(n_envs=4, rollout_len=25, hidden=(16, 16), ppo_epochs=1, critic_epochs=1)
 RUN = dict(
@@ -120,13 +123,13 @@ def test_sigint_in_a_subprocess_then_resume_equals_the_uninterrupted_run(full_ru
     out = tmp_path / "run"
     script = (
         "import os, signal, sys\n"
-        "from lvmarl.training import loop\n"
-        "run = loop.JaxBackend.run\n"
+        "from lvmarl.training import backends\n"
+        "run = backends.JaxBackend.run\n"
         "def interrupted(self, iterations):\n"
         "    metrics = run(self, iterations)\n"
         "    os.kill(os.getpid(), signal.SIGINT)\n"
         "    return metrics\n"
-        "loop.JaxBackend.run = interrupted\n"
+        "backends.JaxBackend.run = interrupted\n"
         "from lvmarl.cli import main\n"
         "sys.exit(main(sys.argv[1:]))\n"
     )
@@ -174,7 +177,7 @@ def test_rows_after_the_last_checkpoint_are_dropped_on_resume(full_run, tmp_path
     (iteration 8): the resumed run drops them, redoes them, and ends as the full run."""
     full, _ = full_run
     out = tmp_path / "run"
-    run = loop.JaxBackend.run
+    run = backends.JaxBackend.run
     calls = []
 
     def crashing(self, iterations):
@@ -183,10 +186,10 @@ def test_rows_after_the_last_checkpoint_are_dropped_on_resume(full_run, tmp_path
             raise RuntimeError("simulated crash")
         return run(self, iterations)
 
-    monkeypatch.setattr(loop.JaxBackend, "run", crashing)
+    monkeypatch.setattr(backends.JaxBackend, "run", crashing)
     with pytest.raises(RuntimeError, match="simulated crash"):
         train(build(TrainConfig, dict(RUN, out=str(out))))
-    monkeypatch.setattr(loop.JaxBackend, "run", run)
+    monkeypatch.setattr(backends.JaxBackend, "run", run)
     rows = (out / "metrics.csv").read_text().splitlines()
     assert len(rows) == 1 + 2 * 6  # header, iterations 1-6 of both seeds
     assert [p.name for p in (out / "checkpoints").iterdir()] == ["4"]
@@ -234,7 +237,7 @@ def test_a_non_finite_seed_is_stopped_and_the_other_goes_on(
 ):
     full, full_summary = full_run
     out = tmp_path / "run"
-    run = loop.JaxBackend.run
+    run = backends.JaxBackend.run
     calls = []
 
     def poisoned(self, iterations):
@@ -244,7 +247,7 @@ def test_a_non_finite_seed_is_stopped_and_the_other_goes_on(
             self.states = self.states.replace(actor_params=params)
         return run(self, iterations)
 
-    monkeypatch.setattr(loop.JaxBackend, "run", poisoned)
+    monkeypatch.setattr(backends.JaxBackend, "run", poisoned)
     code = cli.main(["train", *run_args(), f"out={out}"])
     captured = capsys.readouterr()
     assert code == 1

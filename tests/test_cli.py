@@ -169,8 +169,8 @@ def test_out_that_is_a_file_is_refused(workdir, capsys):
 
 def test_yaml_bool_for_integer_key_is_refused(workdir):
     """Checked at the config layer: with the bug, the command line would start training."""
-    from lvmarl.config import ConfigError, build, load_yaml
-    from lvmarl.training.config import TrainConfig
+    from lvmarl.config.engine import ConfigError, build, load_yaml
+    from lvmarl.config.train import TrainConfig
 
     path = write(workdir / "config.yaml", "n_envs: true\n")
     with pytest.raises(ConfigError, match="n_envs"):
@@ -203,7 +203,7 @@ def test_list_names_algorithms_and_environments(capsys):
 
 
 def test_help_train_lists_every_key_with_default(capsys):
-    from lvmarl.training.config import TrainConfig
+    from lvmarl.config.train import TrainConfig
 
     code, out, err = run_main(["help", "train"], capsys)
     assert code == 0 and err == ""

@@ -7,8 +7,8 @@ import stat
 import jax
 import pytest
 
-from lvmarl.training import compile_cache
-from lvmarl.training.trusted_folder import UntrustedFolderWarning
+from lvmarl.runs import compile_cache
+from lvmarl.runs.trusted_folder import UntrustedFolderWarning
 
 KEYS = (
     "jax_enable_compilation_cache",
@@ -63,8 +63,8 @@ def test_the_command_line_turns_the_cache_on_before_building_the_task(
 ):
     """So that the task constructor's programs are cached as well."""
     from lvmarl import cli
-    from lvmarl.config import ConfigError
-    from lvmarl.training import config as training_config
+    from lvmarl.config import train as training_config
+    from lvmarl.config.engine import ConfigError
 
     seen = {}
 

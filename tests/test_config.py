@@ -9,12 +9,12 @@ import yaml
 
 from lvmarl import cli
 from lvmarl.algorithms import ALGORITHMS, AlgorithmSpec
-from lvmarl.config import ConfigError, load_yaml, save_yaml
+from lvmarl.algorithms.batching import default_batch
+from lvmarl.algorithms.schemes import scheme_for
+from lvmarl.config.engine import ConfigError, load_yaml, save_yaml
+from lvmarl.config.train import TrainConfig, make_config, make_task, preset_for
 from lvmarl.training import loop
-from lvmarl.training.batching import default_batch
-from lvmarl.training.config import TrainConfig, make_config, preset_for
 from lvmarl.training.learner import Learner
-from lvmarl.training.schemes import scheme_for
 
 # The task with a preset: the paper trains clip_happo on simple_reference with 10 epochs.
 PRESET = dict(algo="clip_happo", env="mpe/simple_reference")
@@ -144,4 +144,4 @@ def test_unsupported_combination_is_rejected_when_the_config_is_built(monkeypatc
     # and a Learner given such a configuration directly refuses it too
     config = TrainConfig(algo="shared_clip_happo", **SMALL)
     with pytest.raises(ValueError, match="no update scheme implements"):
-        Learner(config, loop.make_task(config))
+        Learner(config, make_task(config))

@@ -13,10 +13,10 @@ import pytest
 
 from lvmarl.algorithms.coppo import coppo_loss, make_coppo_step
 from lvmarl.algorithms.ppo import make_optimizer
+from lvmarl.algorithms.schemes import coordinated_update
 from lvmarl.algorithms.types import ActorBatch, ActorStep
 from lvmarl.algorithms.weights import other_agents_product, other_agents_weight
 from lvmarl.networks.distributions import Gaussian
-from lvmarl.training.schemes import coordinated_update
 
 SIGMA = 0.5
 EPS1, EPS2 = 0.2, 0.1

@@ -15,9 +15,9 @@ from pathlib import Path
 import jax
 import pytest
 
-from lvmarl import cli, experiments
-from lvmarl.envs.registry import is_known
-from lvmarl.experiments import (
+from lvmarl import cli
+from lvmarl.config import experiments
+from lvmarl.config.experiments import (
     BUDGETS,
     EXPERIMENTS,
     Budget,
@@ -27,7 +27,8 @@ from lvmarl.experiments import (
     plan_experiment,
     runs_of,
 )
-from lvmarl.training.config import TrainConfig, preset_for
+from lvmarl.config.train import TrainConfig, preset_for
+from lvmarl.envs.registry import is_known
 
 pytestmark = pytest.mark.xdist_group("experiment")
 

@@ -25,7 +25,8 @@ import pytest
 from PIL import Image
 
 from lvmarl import cli
-from lvmarl.config import build
+from lvmarl.config.engine import build
+from lvmarl.config.train import TrainConfig, make_config_and_task
 from lvmarl.logging.animation import (
     AnimationError,
     caption_frames,
@@ -33,10 +34,10 @@ from lvmarl.logging.animation import (
     gif_durations,
     write_animation,
 )
-from lvmarl.training.config import TrainConfig, make_config_and_task
-from lvmarl.training.host import Film, HostEvaluator, eval_seed
+from lvmarl.rollout.host_rollout import Film, HostEvaluator, eval_seed
 from lvmarl.training.learner import Learner
-from lvmarl.training.loop import seed_ids, seed_keys, train
+from lvmarl.training.loop import train
+from lvmarl.training.seeds import seed_ids, seed_keys
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # read when a viewer is made, at the first frame
 

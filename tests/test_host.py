@@ -16,15 +16,16 @@ import jax
 import numpy as np
 import pytest
 
-from lvmarl.config import build
+from lvmarl.config.engine import build
+from lvmarl.config.train import TrainConfig, make_task
 from lvmarl.envs import registry
 from lvmarl.envs.base import Observation
 from lvmarl.envs.host import HostStep, HostTask, pad_observation
-from lvmarl.envs.vector import HostVector
-from lvmarl.training import loop
-from lvmarl.training.config import TrainConfig
+from lvmarl.rollout.host_vector import HostVector
+from lvmarl.runs.resume import prepare_resume
+from lvmarl.training import backends
 from lvmarl.training.learner import Learner
-from lvmarl.training.loop import make_task, train
+from lvmarl.training.loop import train
 
 # jaxmarl's import puts back the process's own sys.stdout/sys.stderr (which would undo capsys
 # inside a test), so the built-in tasks are registered while the module is collected.
@@ -252,7 +253,7 @@ def test_a_host_run_resumes_from_its_learner_state(tmp_path, monkeypatch):
     run's own."""
     out = tmp_path / "run"
     config = build(TrainConfig, dict(HOST_RUN, out=str(out)))
-    run, calls = loop.HostBackend.run, []
+    run, calls = backends.HostBackend.run, []
 
     def crashing(self, iterations):
         calls.append(iterations)
@@ -260,21 +261,21 @@ def test_a_host_run_resumes_from_its_learner_state(tmp_path, monkeypatch):
             raise RuntimeError("simulated crash")
         return run(self, iterations)
 
-    monkeypatch.setattr(loop.HostBackend, "run", crashing)
+    monkeypatch.setattr(backends.HostBackend, "run", crashing)
     with pytest.raises(RuntimeError, match="simulated crash"):
         train(config, task=counting_task())
     monkeypatch.undo()
 
-    resume = loop.prepare_resume(config, counting_task(), out)
+    resume = prepare_resume(config, counting_task(), out)
     assert resume.step == 4 and resume.meta["backend"] == "host"
     loaded = {}
-    load = loop.HostBackend.load
+    load = backends.HostBackend.load
 
     def recording(self, state):
         load(self, state)
         loaded.update(iteration=np.asarray(self.states.iteration), key=np.asarray(self.rollout.key))
 
-    monkeypatch.setattr(loop.HostBackend, "load", recording)
+    monkeypatch.setattr(backends.HostBackend, "load", recording)
     summary = train(config, task=counting_task(), resume=resume)
     np.testing.assert_array_equal(loaded["iteration"], [4, 4])
     np.testing.assert_array_equal(loaded["key"], np.asarray(resume.state["rollout"]["key"]))

@@ -15,11 +15,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from lvmarl.config import build
+from lvmarl.config.engine import build
+from lvmarl.config.train import TrainConfig, make_config, task_options
 from lvmarl.envs import make
-from lvmarl.training.config import TrainConfig, make_config, task_options
-from lvmarl.training.host import HostRollout
-from lvmarl.training.learner import Learner, _step_major
+from lvmarl.rollout.host_rollout import HostRollout
+from lvmarl.training.learner import Learner
+from lvmarl.training.samples import step_major
 
 # Episodes of 7 steps in rollouts of 12 with chunks of 4: episodes start inside chunks, at a
 # chunk's first step and across the iteration boundary.
@@ -110,7 +111,7 @@ def test_chunked_passes_equal_the_step_by_step_host_rollout(host_rolled):
         inputs = learner.critic_inputs(tr.observation)
         single = learner._critic_chunks(inputs, tr.critic_hidden, tr.start, 1)
         one_step = jax.vmap(learner.value)(state.critic_params, single)
-        return _step_major(log_prob, steps), outputs, learner._critic_steps(one_step, steps)
+        return step_major(log_prob, steps), outputs, learner._critic_steps(one_step, steps)
 
     log_prob, chunked_values, step_values = recompute(state, tr)
     np.testing.assert_allclose(log_prob, tr.log_prob, rtol=1e-5, atol=1e-5)

@@ -33,15 +33,16 @@ import pytest
 
 import lvmarl
 from lvmarl import cli
-from lvmarl.config import build
+from lvmarl.config.engine import build
+from lvmarl.config.train import TrainConfig
 from lvmarl.envs.host import HostStep, HostTask, pad_observation
 from lvmarl.envs.mamujoco import make_mamujoco
 from lvmarl.envs.pettingzoo import mpe2_simple_spread_task
 from lvmarl.envs.snapshot import EnvStateError, dumps, load_env, save_env
-from lvmarl.envs.vector import HostVector
-from lvmarl.training import loop
-from lvmarl.training.checkpoint import Checkpoints
-from lvmarl.training.config import TrainConfig
+from lvmarl.rollout.host_vector import HostVector
+from lvmarl.runs.checkpoint import Checkpoints
+from lvmarl.runs.resume import prepare_resume
+from lvmarl.training import backends
 from lvmarl.training.loop import train
 
 # -- one environment ------------------------------------------------------------------------
@@ -241,7 +242,7 @@ TINY = dict(
 
 def crash_after_checkpoint(config: TrainConfig, task=None) -> None:
     """Train until the chunk after the first checkpoint (iteration 4) raises."""
-    run, calls = loop.HostBackend.run, []
+    run, calls = backends.HostBackend.run, []
 
     def crashing(self, iterations):
         calls.append(iterations)
@@ -249,12 +250,12 @@ def crash_after_checkpoint(config: TrainConfig, task=None) -> None:
             raise RuntimeError("simulated crash")
         return run(self, iterations)
 
-    loop.HostBackend.run = crashing
+    backends.HostBackend.run = crashing
     try:
         with pytest.raises(RuntimeError, match="simulated crash"):
             train(config, task=task)
     finally:
-        loop.HostBackend.run = run
+        backends.HostBackend.run = run
 
 
 def set_format_version_1(run: Path, step: int) -> None:
@@ -346,7 +347,7 @@ def test_environments_that_cannot_be_saved_resume_with_fresh_episodes(tmp_path, 
     assert (
         meta["environments"]["saved"] is False and "_thread.lock" in meta["environments"]["reason"]
     )
-    resume = loop.prepare_resume(config, walk_task(locked_walk_env), out)
+    resume = prepare_resume(config, walk_task(locked_walk_env), out)
     assert resume.environments is None and "could not be saved" in resume.fresh_episodes
     summary = train(config, task=walk_task(locked_walk_env), resume=resume)
     assert summary["status"] == "finished"

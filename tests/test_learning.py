@@ -33,8 +33,8 @@ from __future__ import annotations
 
 import pytest
 
-from lvmarl.config import build
-from lvmarl.training.config import TrainConfig
+from lvmarl.config.engine import build
+from lvmarl.config.train import TrainConfig
 from lvmarl.training.loop import train
 
 MARGIN = 6.0

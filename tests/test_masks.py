@@ -17,14 +17,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from lvmarl.algorithms.ppo import make_optimizer, make_ppo_step, ppo_loss
+from lvmarl.algorithms.schemes import sequential_update, train_passes
 from lvmarl.algorithms.trpo import trpo_surrogate
 from lvmarl.algorithms.types import ActorBatch, normalize_advantages
 from lvmarl.algorithms.weights import previous_agents_weight
 from lvmarl.envs.base import Observation
 from lvmarl.networks.distributions import Categorical
 from lvmarl.networks.mlp import Actor
-from lvmarl.training.rollout import act
-from lvmarl.training.schemes import sequential_update, train_passes
+from lvmarl.rollout.jax_rollout import act
 
 A = 6  # actions
 D = 5  # observation size

@@ -1,4 +1,4 @@
-"""The program store (training/program_store.py): a second compile of the same function for the
+"""The program store (runs/program_store.py): a second compile of the same function for the
 same shapes loads its lowered program instead of tracing it, and computes the same numbers."""
 
 from __future__ import annotations
@@ -17,12 +17,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from lvmarl.config import build
-from lvmarl.training import program_store
-from lvmarl.training.config import TrainConfig
+from lvmarl.config.engine import build
+from lvmarl.config.train import TrainConfig
+from lvmarl.runs import program_store
+from lvmarl.runs.program_store import ProgramStore, compile_program, store_for
+from lvmarl.runs.trusted_folder import UntrustedFolderWarning
 from lvmarl.training.loop import train
-from lvmarl.training.program_store import ProgramStore, compile_program, store_for
-from lvmarl.training.trusted_folder import UntrustedFolderWarning
 
 TINY = dict(n_envs=4, rollout_len=25, hidden=(16, 16), ppo_epochs=1, critic_epochs=1)
 
@@ -271,8 +271,8 @@ def test_a_store_folder_others_can_write_to_is_not_used(tmp_path, monkeypatch):
 SECOND_START = """
 import json, sys
 from pathlib import Path
-from lvmarl.training import program_store
-from lvmarl.training.config import make_config
+from lvmarl.runs import program_store
+from lvmarl.config.train import make_config
 from lvmarl.training.loop import train
 
 loaded = []

@@ -14,13 +14,14 @@ import numpy as np
 import pytest
 
 from lvmarl.algorithms.registry import ALGORITHMS
-from lvmarl.config import ConfigError, build
+from lvmarl.config.engine import ConfigError, build
+from lvmarl.config.presets import SMAX_RECURRENT
+from lvmarl.config.train import TrainConfig, make_config, preset_for, task_options
 from lvmarl.envs import make
 from lvmarl.networks.mlp import GRU
-from lvmarl.training.checkpoint import Checkpoints
-from lvmarl.training.config import TrainConfig, make_config, preset_for, task_options
-from lvmarl.training.learner import Learner, _chunk_major, _step_major
-from lvmarl.training.presets import SMAX_RECURRENT
+from lvmarl.runs.checkpoint import Checkpoints
+from lvmarl.training.learner import Learner
+from lvmarl.training.samples import chunk_major, step_major
 
 # Episodes of 7 steps in rollouts of 12 with chunks of 4: episodes start inside chunks, at a
 # chunk's first step and across the iteration boundary.
@@ -73,12 +74,12 @@ def test_chunk_major_layout_round_trips():
     """[T, E, K, ...] -> [K, (T/L)·E, L, ...] keeps each chunk's steps consecutive in time."""
     steps, envs, items, length = 6, 2, 3, 3
     x = jnp.arange(steps * envs * items).reshape(steps, envs, items)
-    chunks = _chunk_major(x, length)
+    chunks = chunk_major(x, length)
     assert chunks.shape == (items, steps // length * envs, length)
     # chunk 1 of env 0 for item 2: steps 0..2 of env 1
     np.testing.assert_array_equal(chunks[2, 1], x[0:3, 1, 2])
     np.testing.assert_array_equal(chunks[2, 2], x[3:6, 0, 2])
-    np.testing.assert_array_equal(_step_major(chunks, steps), x)
+    np.testing.assert_array_equal(step_major(chunks, steps), x)
 
 
 # -- chunked passes equal the rollout -------------------------------------------------------
@@ -127,7 +128,7 @@ def test_chunked_forward_pass_equals_the_step_by_step_rollout(rolled):
         inputs = learner.critic_inputs(tr.observation)
         single = learner._critic_chunks(inputs, tr.critic_hidden, tr.start, 1)
         one_step = jax.vmap(learner.value)(state.critic_params, single)
-        return _step_major(log_prob, steps), outputs, learner._critic_steps(one_step, steps)
+        return step_major(log_prob, steps), outputs, learner._critic_steps(one_step, steps)
 
     log_prob, chunked_values, step_values = recompute(state, tr)
     np.testing.assert_allclose(log_prob, tr.log_prob, rtol=1e-5, atol=1e-5)

@@ -190,7 +190,7 @@ def test_the_committed_page_is_what_the_committed_data_make(tmp_path):
 
 
 def test_every_claim_reads_panels_of_the_experiment_table():
-    from lvmarl.experiments import EXPERIMENTS
+    from lvmarl.config.experiments import EXPERIMENTS
 
     for claim in claims.CLAIMS:
         assert claim.commands and claim.paper and claim.figure

@@ -1,4 +1,4 @@
-"""A rollout draws its random numbers before its loop (training/rollout.py): the same numbers as
+"""A rollout draws its random numbers before its loop (rollout/jax_rollout.py): the same numbers as
 drawing them in every step, as the rollout did step by step."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ import numpy as np
 
 from lvmarl.envs.base import Observation
 from lvmarl.networks.mlp import Actor
-from lvmarl.training.rollout import act, agent_noise, step_randomness
+from lvmarl.rollout.jax_rollout import act, agent_noise, step_randomness
 
 
 def _agents(discrete: bool, agents: int = 3, envs: int = 4):

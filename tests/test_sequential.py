@@ -14,10 +14,10 @@ import pytest
 
 from lvmarl.algorithms.metrics import REDUCTIONS
 from lvmarl.algorithms.ppo import make_optimizer, make_ppo_step
+from lvmarl.algorithms.schemes import interleaved_update, sequential_update, simultaneous_update
 from lvmarl.algorithms.types import ActorBatch, ActorStep, masked_variance
 from lvmarl.networks.distributions import Gaussian
 from lvmarl.networks.mlp import Actor
-from lvmarl.training.schemes import interleaved_update, sequential_update, simultaneous_update
 
 SIGMA = 0.5
 N, B, D = 3, 6, 3

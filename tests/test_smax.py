@@ -14,10 +14,10 @@ import pytest
 from jaxmarl.environments.smax.smax_env import MAP_NAME_TO_SCENARIO
 
 from lvmarl import cli
-from lvmarl.config import build
+from lvmarl.config.engine import build
+from lvmarl.config.train import TrainConfig, preset_for
 from lvmarl.envs import make
 from lvmarl.envs.registry import available, is_known
-from lvmarl.training.config import TrainConfig, preset_for
 from lvmarl.training.learner import Learner
 
 N, ENEMIES = 3, 3

@@ -21,10 +21,9 @@ import jax
 import numpy as np
 import pytest
 
-from lvmarl.config import build
-from lvmarl.training.config import TrainConfig, preset_for
+from lvmarl.config.engine import build
+from lvmarl.config.train import TrainConfig, make_task, preset_for
 from lvmarl.training.learner import Learner
-from lvmarl.training.loop import make_task
 
 THRESHOLD = 0.1
 ITERATIONS, CHUNK = 60, 10

@@ -20,11 +20,11 @@ import pytest
 import yaml
 
 from lvmarl import cli
-from lvmarl.config import ConfigError, save_yaml
+from lvmarl.config.engine import ConfigError, save_yaml
+from lvmarl.config.train import make_config
 from lvmarl.sweep import expand, plan_sweep, run_name, split_values, sweep_values
 from lvmarl.sweep.grid import MAX_NAME, cli_token
 from lvmarl.sweep.runs import FAILED, FINISHED, INTERRUPTED, PENDING, last_error_line, outcome
-from lvmarl.training.config import make_config
 
 pytestmark = pytest.mark.xdist_group("sweep")
 

@@ -3,7 +3,7 @@ import json
 import numpy as np
 import pytest
 
-from lvmarl import config
+from lvmarl.config import engine as config
 from lvmarl.theory import algorithm1, games, prop1
 from lvmarl.theory.commands import (
     DEFAULT_BETA,

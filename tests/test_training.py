@@ -21,12 +21,12 @@ import yaml
 
 from lvmarl import cli
 from lvmarl.algorithms import ALGORITHMS
+from lvmarl.algorithms.schemes import scheme_for
 from lvmarl.algorithms.types import normalize_advantages
-from lvmarl.config import build
-from lvmarl.training.config import TrainConfig
+from lvmarl.config.engine import build
+from lvmarl.config.train import TrainConfig, make_task
 from lvmarl.training.learner import Learner
-from lvmarl.training.loop import make_task, train
-from lvmarl.training.schemes import scheme_for
+from lvmarl.training.loop import train
 
 TINY = dict(n_envs=4, rollout_len=25, hidden=(16, 16), ppo_epochs=1, critic_epochs=1)
 BASE_ALGO = "clip_happo"

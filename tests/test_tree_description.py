@@ -14,8 +14,8 @@ import pytest
 from flax import struct
 
 from lvmarl.algorithms.value_norm import ValueNormState
+from lvmarl.runs.tree_description import LEAF, Undescribable, describe, rebuild
 from lvmarl.training.state import LearnerState
-from lvmarl.training.tree_description import LEAF, Undescribable, describe, rebuild
 
 
 class Point(NamedTuple):

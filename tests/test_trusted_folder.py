@@ -8,8 +8,8 @@ import stat
 
 import pytest
 
-from lvmarl.training import trusted_folder
-from lvmarl.training.trusted_folder import read_private_file, stat_problem, untrusted_reason
+from lvmarl.runs import trusted_folder
+from lvmarl.runs.trusted_folder import read_private_file, stat_problem, untrusted_reason
 
 ME = 1000
 

@@ -26,7 +26,7 @@ import yaml
 
 from lvmarl import cli
 from lvmarl.analysis.runs import find_runs
-from lvmarl.config import ConfigError
+from lvmarl.config.engine import ConfigError
 from lvmarl.sweep.execute import python_path
 from lvmarl.tune import plan_tune, run_tune, tune_values
 from lvmarl.tune.execute import OWNER, open_folder

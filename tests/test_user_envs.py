@@ -17,7 +17,7 @@ pytest.importorskip("pettingzoo")
 pytest.importorskip("mpe2")
 
 from lvmarl import cli  # noqa: E402
-from lvmarl.config import load_yaml  # noqa: E402
+from lvmarl.config.engine import load_yaml  # noqa: E402
 from lvmarl.envs import registry, user_envs  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -20,7 +20,7 @@ from dataclasses import dataclass, fields
 from functools import partial
 from pathlib import Path
 
-from lvmarl.config import ConfigError, build, describe, field, load_yaml, parse_assignments
+from lvmarl.config.engine import ConfigError, build, describe, field, load_yaml, parse_assignments
 
 EXAMPLES = """examples:
   lvmarl train
@@ -57,13 +57,13 @@ def _train_values(argv: Sequence[str]) -> dict[str, object]:
 def _use_compile_cache(setting: str) -> None:
     """Turn the compile cache on (or off) before the task is built: its constructor's small
     programs are then read from the cache too (``train`` applies the same setting again)."""
-    from lvmarl.training import compile_cache
+    from lvmarl.runs import compile_cache
 
     compile_cache.configure(setting)
 
 
 def _train_config(argv: Sequence[str]):
-    from lvmarl.training.config import make_config
+    from lvmarl.config.train import make_config
 
     return make_config(_train_values(argv))
 
@@ -72,14 +72,15 @@ def _train(argv: Sequence[str]) -> int:
     if any(token.startswith("resume=") for token in argv):
         return _resume(argv)
     try:
-        from lvmarl.training.config import TrainConfig, make_config_and_task
+        from lvmarl.config.train import TrainConfig, make_config_and_task
 
         values = _train_values(argv)
         _use_compile_cache(build(TrainConfig, values).compile_cache)
         config, task = make_config_and_task(values)
     except ValueError as error:  # checked before JAX is imported: a bad key fails at once
         return _error(str(error))
-    from lvmarl.training.loop import prepare_out_dir, train
+    from lvmarl.runs.run_folder import prepare_out_dir
+    from lvmarl.training.loop import train
 
     try:
         config, out = prepare_out_dir(config)
@@ -107,7 +108,10 @@ class ResumeOptions:
 
 
 def _resume(argv: Sequence[str]) -> int:
-    from lvmarl.training.loop import load_run_config, make_task, prepare_resume, train
+    from lvmarl.config.train import make_task
+    from lvmarl.runs.resume import prepare_resume
+    from lvmarl.runs.run_folder import load_run_config
+    from lvmarl.training.loop import train
 
     try:
         given = parse_assignments(argv)
@@ -172,7 +176,7 @@ def _report(summary: dict, out) -> int:
 
 
 def _eval(argv: Sequence[str]) -> int:
-    from lvmarl.training.evaluate import EvalConfig, EvalError, run_eval
+    from lvmarl.runs.evaluate import EvalConfig, EvalError, run_eval
 
     # a sweep's run folders are named key=value: a first argument that exists is the folder
     if not argv or ("=" in argv[0] and not Path(argv[0]).exists()):
@@ -210,19 +214,17 @@ def _eval(argv: Sequence[str]) -> int:
     return 0
 
 
-def _analysis(command: str, argv: Sequence[str]) -> int:
+def _analysis(command: str, run_name: str, argv: Sequence[str]) -> int:
+    """``lvmarl plot`` and ``lvmarl report``: ``lvmarl.analysis.commands.<run_name>`` on a
+    folder, with the keys of the command's configuration class in ``COMMANDS``."""
     from lvmarl.analysis import commands
     from lvmarl.analysis.stats import MissingExtra
 
-    config_cls, run = {
-        "plot": (commands.PlotConfig, commands.run_plot),
-        "report": (commands.ReportConfig, commands.run_report),
-    }[command]
     if not argv or "=" in argv[0]:
         return _error(f"{command} needs a folder: lvmarl {command} SOURCE [key=value ...]")
     try:
-        config = build(config_cls, parse_assignments(argv[1:]))
-        result = run(argv[0], config)
+        config = build(COMMANDS[command].keys(), parse_assignments(argv[1:]))
+        result = getattr(commands, run_name)(argv[0], config)
     except (ValueError, MissingExtra) as error:  # ConfigError and RunError included
         return _error(str(error))
     for group in result["groups"]:
@@ -245,7 +247,7 @@ def _sweep(argv: Sequence[str]) -> int:
 
 
 def _experiment(argv: Sequence[str]) -> int:
-    from lvmarl import experiments
+    from lvmarl.config import experiments
 
     if not argv or argv[0] == "list":
         if argv[1:]:
@@ -304,22 +306,45 @@ def _tune(argv: Sequence[str]) -> int:
     return run_tune(plan, backend)
 
 
-def _theory(argv: Sequence[str]) -> int:
-    from lvmarl.theory import commands
+@dataclass(frozen=True)
+class TheoryCommand:
+    """One ``lvmarl theory NAME``: its line in the usage text, and the names of its
+    configuration class and of the function that runs it in ``lvmarl.theory.commands``
+    (imported only when the command runs or help asks for its keys)."""
 
-    subcommands = {
-        "prop1": (commands.Prop1Config, commands.run_prop1),
-        "converge": (commands.ConvergeConfig, commands.run_converge),
-    }
-    if not argv or argv[0] not in subcommands:
+    usage: str
+    config: str
+    run: str
+
+
+# The one table of lvmarl theory's commands: dispatch, usage, help and the error read it.
+THEORY_COMMANDS: dict[str, TheoryCommand] = {
+    "prop1": TheoryCommand(
+        "Proposition 1: ratio-product growth in the 2N-agent majority game",
+        "Prop1Config",
+        "run_prop1",
+    ),
+    "converge": TheoryCommand(
+        "Algorithm 1 with exact updates on small cooperative games",
+        "ConvergeConfig",
+        "run_converge",
+    ),
+}
+THEORY_MODULE = "lvmarl.theory.commands"
+
+
+def _theory(argv: Sequence[str]) -> int:
+    if not argv or argv[0] not in THEORY_COMMANDS:
         name = argv[0] if argv else ""
-        return _error(f"unknown theory command {name!r}; valid choices: prop1, converge")
-    config_cls, run = subcommands[argv[0]]
+        return _error(
+            f"unknown theory command {name!r}; valid choices: {', '.join(THEORY_COMMANDS)}"
+        )
+    command = THEORY_COMMANDS[argv[0]]
     try:
-        config = build(config_cls, parse_assignments(argv[1:]))
+        config = build(_keys(THEORY_MODULE, command.config), parse_assignments(argv[1:]))
     except ConfigError as error:
         return _error(str(error))
-    run(config)
+    getattr(importlib.import_module(THEORY_MODULE), command.run)(config)
     return 0
 
 
@@ -341,7 +366,7 @@ def _list() -> int:
 
 
 def _keys(module: str, name: str) -> type:
-    """The configuration class ``module.name``, imported only when help asks for it."""
+    """The configuration class ``module.name``, imported only when a command or help needs it."""
     return getattr(importlib.import_module(module), name)
 
 
@@ -362,11 +387,6 @@ class Command:
     notes: tuple[str, ...] = ()
 
 
-def _theory_help(command: str) -> Command:
-    name = "Prop1Config" if command == "prop1" else "ConvergeConfig"
-    return Command(_theory, (), partial(_keys, "lvmarl.theory.commands", name), f"theory {command}")
-
-
 # The one table of the commands: dispatch, usage, help and the errors all read it.
 COMMANDS: dict[str, Command] = {
     "train": Command(
@@ -375,7 +395,7 @@ COMMANDS: dict[str, Command] = {
             ("train", "train an algorithm on a task (default: clip_happo on mpe/simple_spread)"),
             ("train resume=DIR", "continue an interrupted run from its latest checkpoint"),
         ),
-        partial(_keys, "lvmarl.training.config", "TrainConfig"),
+        partial(_keys, "lvmarl.config.train", "TrainConfig"),
         notes=(
             f"  {'config':24s} {'':28s} a config.yaml to start from (replays a run)",
             f"  {'resume':24s} {'':28s} a run folder to continue from its latest checkpoint",
@@ -390,7 +410,7 @@ COMMANDS: dict[str, Command] = {
                 "evaluate a run's saved policies (render=true: an animation of an episode)",
             ),
         ),
-        partial(_keys, "lvmarl.training.evaluate", "EvalConfig"),
+        partial(_keys, "lvmarl.runs.evaluate", "EvalConfig"),
     ),
     "sweep": Command(
         _sweep,
@@ -425,19 +445,15 @@ COMMANDS: dict[str, Command] = {
         ),
     ),
     "theory": Command(
-        _theory,
-        (
-            ("theory prop1", "Proposition 1: ratio-product growth in the 2N-agent majority game"),
-            ("theory converge", "Algorithm 1 with exact updates on small cooperative games"),
-        ),
+        _theory, tuple((f"theory {name}", c.usage) for name, c in THEORY_COMMANDS.items())
     ),
     "plot": Command(
-        partial(_analysis, "plot"),
+        partial(_analysis, "plot", "run_plot"),
         (("plot SOURCE", "learning curves (IQM, bootstrap CIs) of the runs under SOURCE"),),
         partial(_keys, "lvmarl.analysis.commands", "PlotConfig"),
     ),
     "report": Command(
-        partial(_analysis, "report"),
+        partial(_analysis, "report", "run_report"),
         (("report SOURCE", "figures, tables, one HTML page and a marl-eval JSON of those runs"),),
         partial(_keys, "lvmarl.analysis.commands", "ReportConfig"),
     ),
@@ -451,7 +467,7 @@ COMMANDS: dict[str, Command] = {
             ),
             ("experiment list", "the named experiments, their grids and budgets"),
         ),
-        partial(_keys, "lvmarl.experiments", "ExperimentConfig"),
+        partial(_keys, "lvmarl.config.experiments", "ExperimentConfig"),
         notes=("  lvmarl experiment list: the experiments (NAME), their grids and budgets",),
     ),
     "results": Command(
@@ -473,7 +489,10 @@ COMMANDS: dict[str, Command] = {
 # what lvmarl help describes beyond the commands' own names
 HELP_TOPICS: dict[str, Command] = {
     **{c.help_name or name: c for name, c in COMMANDS.items() if c.keys is not None},
-    **{f"theory {t}": _theory_help(t) for t in ("prop1", "converge")},
+    **{
+        f"theory {name}": Command(_theory, (), partial(_keys, THEORY_MODULE, c.config))
+        for name, c in THEORY_COMMANDS.items()
+    },
 }
 
 

@@ -23,10 +23,10 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from lvmarl.algorithms.batching import map_leading
 from lvmarl.algorithms.ppo import apply_updates
 from lvmarl.algorithms.types import ActorBatch, ActorStep, PolicyApply
 from lvmarl.algorithms.weights import other_agents_product
-from lvmarl.training.batching import map_leading
 
 
 def _agent_means(x: jax.Array, mask: jax.Array) -> jax.Array:

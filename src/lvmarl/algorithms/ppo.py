@@ -1,7 +1,7 @@
 """The PPO actor step (docs/algorithms.md, "PPO step"): the clipped surrogate with the previous
 agents' weight outside the min, a masked-mean entropy bonus, Adam with a global grad-norm clip. The
 step is one Adam step on one minibatch; the update scheme makes the ``ppo_epochs`` passes over the
-batch in ``num_minibatches`` shuffled minibatches (``lvmarl.training.schemes``)."""
+batch in ``num_minibatches`` shuffled minibatches (``lvmarl.algorithms.schemes``)."""
 
 from __future__ import annotations
 

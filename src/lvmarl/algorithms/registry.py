@@ -1,7 +1,7 @@
 """The algorithms as combinations of orthogonal choices (docs/algorithms.md).
 
 clip_happo differs from happo in exactly one field: ``weight="clipped"`` instead of ``"raw"``.
-Which update scheme runs a row is decided in ``lvmarl.training.schemes.scheme_for``; a row no
+Which update scheme runs a row is decided in ``lvmarl.algorithms.schemes.scheme_for``; a row no
 scheme implements is refused there, when the configuration is built.
 """
 

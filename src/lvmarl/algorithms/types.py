@@ -54,17 +54,18 @@ class ActorStep(NamedTuple):
     """One trust-region step of an actor on one minibatch, after the init/update contract of an
     optax ``GradientTransformation``.
 
-    init(params) -> opt_state.
+    init(params) -> opt_state: the state a parameter set starts from (``schemes.init_opt_state``
+        makes every set's); the step owns it, so a step without one (TRPO's) gives ``()``.
     update(params, opt_state, minibatch, weight [b], learning_rate []) ->
         (params, opt_state, metrics: dict of scalars): one optimizer step (PPO: one Adam step;
         TRPO: one natural-gradient step with its line search).
     epochs, num_minibatches: how many passes over an agent's samples the update scheme makes,
         and into how many shuffled minibatches it cuts each pass (TRPO: one pass, one batch).
 
-    The update schemes (``lvmarl.training.schemes``) own the loops over epochs × minibatches ×
+    The update schemes (``lvmarl.algorithms.schemes``) own the loops over epochs × minibatches ×
     agents and call ``update`` once per minibatch and agent; metrics are averaged over the
-    calls. A joint step (CoPPO's) takes every agent's minibatch at once: params [P, ...],
-    minibatch [N, b], weight [N, b], and reports metrics [N].
+    calls. A joint step (CoPPO's) takes every agent's minibatch at once: params [P, ...] (in
+    ``init`` too), minibatch [N, b], weight [N, b], and reports metrics [N].
     """
 
     init: Callable[[Any], Any]

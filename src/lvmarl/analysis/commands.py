@@ -13,7 +13,7 @@ from typing import Literal
 
 from lvmarl.analysis import figures, html, marl_eval, stats, tables
 from lvmarl.analysis.runs import Group, RunError, group_runs, load_runs
-from lvmarl.config import field
+from lvmarl.config.engine import field
 
 WIN_RATE = "eval_win_rate"
 DEFAULT_METRICS = ("eval_return",)

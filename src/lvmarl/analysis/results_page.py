@@ -35,7 +35,7 @@ from lvmarl.analysis.results_data import (  # noqa: E402
     write_panel,
 )
 from lvmarl.analysis.runs import RunError  # noqa: E402
-from lvmarl.config import field  # noqa: E402
+from lvmarl.config.engine import field  # noqa: E402
 
 MACHINE = "one 2-core x86-64 CPU, no GPU (the machine CI runs on), shared with other jobs"
 DIGEST_KEY = "Description"

@@ -11,17 +11,23 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
-from jaxmarl.environments.multi_agent_env import (
-    Actions,
-    AvailActions,
-    Dones,
-    Infos,
-    MultiAgentEnv,
-    Observations,
-    Rewards,
-    State,
-)
-from jaxmarl.environments.spaces import Box, Discrete
+
+from lvmarl.envs.jaxmarl_adapter import JaxMarlTask
+from lvmarl.envs.jaxmarl_imports import package_inits_deferred
+from lvmarl.envs.options import check_no_obs_options
+
+with package_inits_deferred():
+    from jaxmarl.environments.multi_agent_env import (
+        Actions,
+        AvailActions,
+        Dones,
+        Infos,
+        MultiAgentEnv,
+        Observations,
+        Rewards,
+        State,
+    )
+    from jaxmarl.environments.spaces import Box, Discrete
 
 OBS_DIM = 1
 N_ACTIONS = 2
@@ -80,9 +86,6 @@ def make_majority(
     obsk: int = 1,
 ):
     """The majority game with ``agents`` (even) agents as a ``Task``; actions are discrete."""
-    from lvmarl.envs.jaxmarl_adapter import JaxMarlTask
-    from lvmarl.envs.registry import check_no_obs_options
-
     check_no_obs_options(f"majority/{agents}", obs_mode, obsk)
 
     if action_space not in ("default", "discrete"):

@@ -39,21 +39,15 @@ from typing import Any
 
 import numpy as np
 
+from lvmarl.config.presets import MAMUJOCO_TASKS
 from lvmarl.envs.base import Observation
 from lvmarl.envs.host import HostStep, HostTask, pad_observation
 from lvmarl.envs.mujoco_frames import MujocoFrames
 
-PAPER_TASKS = (
-    "Ant-4x2",
-    "Ant-8x1",
-    "HalfCheetah-2x3",
-    "HalfCheetah-6x1",
-    "Humanoid-17x1",
-    "Walker2d-3x2",
-    "Walker2d-6x1",
-    "ManySegmentSwimmer-10x2",
-    "ManySegmentSwimmer-20x1",
-)
+# The paper's nine tasks: the keys of the table of their settings in config/presets.py, plain
+# data that imports nothing (so neither JAX nor a cycle). A fixed robot is built in these
+# configurations only.
+PAPER_TASKS = tuple(MAMUJOCO_TASKS)
 # Generated many-segment robots accept any NxK (N agents of K segments each).
 MANY_SEGMENT = ("ManySegmentSwimmer", "ManySegmentAnt")
 # Actuators per segment of a many-segment robot.

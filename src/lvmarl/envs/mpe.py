@@ -9,12 +9,16 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxmarl.environments.mpe.default_params import CONTINUOUS_ACT, DISCRETE_ACT
-from jaxmarl.environments.mpe.simple_reference import SimpleReferenceMPE
-from jaxmarl.environments.mpe.simple_speaker_listener import SimpleSpeakerListenerMPE
-from jaxmarl.environments.mpe.simple_spread import SimpleSpreadMPE
 
 from lvmarl.envs.jaxmarl_adapter import ArrayStep, JaxMarlTask
+from lvmarl.envs.jaxmarl_imports import package_inits_deferred
+from lvmarl.envs.options import check_no_obs_options
+
+with package_inits_deferred():
+    from jaxmarl.environments.mpe.default_params import CONTINUOUS_ACT, DISCRETE_ACT
+    from jaxmarl.environments.mpe.simple_reference import SimpleReferenceMPE
+    from jaxmarl.environments.mpe.simple_speaker_listener import SimpleSpeakerListenerMPE
+    from jaxmarl.environments.mpe.simple_spread import SimpleSpreadMPE
 
 MPE_EPISODE_LENGTH = 25
 
@@ -135,8 +139,6 @@ def make_mpe(
     """An MPE scenario as a ``Task``; ``action_space`` is "continuous" (the default) or
     "discrete". ``num_agents`` (simple_spread only, for the scaling benchmark): N agents and N
     landmarks instead of jaxmarl's 3, in a task named ``mpe/simple_spread_N``."""
-    from lvmarl.envs.registry import check_no_obs_options
-
     check_no_obs_options(f"mpe/{scenario}", obs_mode, obsk)
     if action_space == "default":
         action_space = "continuous"

@@ -12,6 +12,10 @@ Users register their own jaxmarl-API environment in a few lines::
 A PettingZoo environment needs no registration: ``pettingzoo:MODULE:FACTORY`` names its
 factory, and the ``lvmarl.envs`` entry points of installed packages add names of their own
 (``user_envs.py``). Registered names come first.
+
+The registry imports the environment modules, never the other way round. Those that import
+jaxmarl (``mpe``, ``majority``, ``smax``) are imported when a name first needs them: jaxmarl's
+modules take seconds to import, and listing the SMAX maps imports jaxmarl's SMAX (0.7 s).
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ import warnings
 from collections.abc import Callable
 from typing import Any
 
+from lvmarl.envs import mamujoco, pettingzoo_adapter, user_envs
 from lvmarl.envs.base import Task
 
 _REGISTRY: dict[str, Callable[..., Task]] = {}
@@ -30,18 +35,9 @@ _FAMILIES: dict[str, Callable[..., Task]] = {}
 _UNAVAILABLE: dict[str, str] = {}
 
 
-def check_no_obs_options(name: str, obs_mode: str = "default", obsk: int = 1) -> None:
-    """For tasks with one observation layout: refuse ``obs_mode``/``obsk`` (one-line error)."""
-    if obs_mode != "default":
-        raise ValueError(
-            f"env {name!r} has one observation layout; obs_mode={obs_mode!r} is not available "
-            "(valid: default)"
-        )
-    if obsk != 1:
-        raise ValueError(f"env {name!r} has no obsk option (got obsk={obsk})")
-
-
 def register(name: str, factory: Callable[..., Task]) -> None:
+    """Add the task ``name``, built by ``factory(**options)``; a name that is taken (a built-in
+    SMAX map's included) is a ValueError."""
     if name.startswith("smax/"):
         _register_smax()  # so that a built-in map's name is refused here, not later
     if name in _REGISTRY:
@@ -74,8 +70,6 @@ def _entry_points() -> dict[str, str]:
     """The ``lvmarl.envs`` entry points whose names are not taken by a registered task or one
     of lvmarl's families (those are left out, with a warning), name -> ``module:attribute``;
     read once per process."""
-    from lvmarl.envs import user_envs
-
     _register_builtin()
     points = user_envs.entry_points()
     # smax/ names are lvmarl's too (registered later: listing them imports jaxmarl's SMAX)
@@ -91,8 +85,6 @@ def _entry_points() -> dict[str, str]:
 def _user_reference(name: str) -> Any:
     """The ``user_envs.EnvReference`` that ``name`` makes (None: it makes none); a malformed
     ``pettingzoo:`` name or option is a ValueError."""
-    from lvmarl.envs import user_envs
-
     if user_envs.is_reference(name):
         return user_envs.parse(name)
     return user_envs.entry_point_reference(name, _entry_points())
@@ -115,8 +107,6 @@ def _lookup(name: str) -> bool:
 def _is_user_name(name: str) -> bool:
     """A ``pettingzoo:`` name (checked when it is built) or an entry point's name, with options
     or not."""
-    from lvmarl.envs import user_envs
-
     return user_envs.is_reference(name) or name.split(":")[0] in _entry_points()
 
 
@@ -151,8 +141,6 @@ def make(name: str, **options: Any) -> Task:
     if family is None:
         reference = _user_reference(name)
         if reference is not None:
-            from lvmarl.envs import user_envs
-
             return user_envs.make_task(reference, **options)
         raise ValueError(
             f"unknown env {name!r}; valid choices: {', '.join(available())}, or a PettingZoo "
@@ -188,8 +176,10 @@ def _register_builtin_tasks() -> None:
             lambda scenario=scenario, **options: mpe.make_mpe(scenario, **options),
         )
     register_family("majority/<2N>", _majority_factory)
-    register_family("mamujoco/<Task>-<conf>", _mamujoco_factory)
-    register("pettingzoo/mpe2_simple_spread", _mpe2_simple_spread_factory)
+    # a HostTask, stepped from Python; the mujoco extra is imported when one is built
+    register_family("mamujoco/<Task>-<conf>", mamujoco.make_mamujoco)
+    # pettingzoo and mpe2 (the "pettingzoo" extra) are imported when the task is built
+    register("pettingzoo/mpe2_simple_spread", pettingzoo_adapter.mpe2_simple_spread_task)
 
 
 def _register_smax() -> None:
@@ -216,17 +206,3 @@ def _majority_factory(suffix: str, **options: Any) -> Task:
     if not suffix.isdigit() or int(suffix) < 2 or int(suffix) % 2:
         raise ValueError(f"unknown env 'majority/{suffix}'; the agent count must be even and >= 2")
     return majority.make_majority(int(suffix), **options)
-
-
-def _mamujoco_factory(suffix: str, **options: Any) -> Any:
-    """A ``HostTask`` (stepped from Python); see ``lvmarl.envs.mamujoco``."""
-    from lvmarl.envs import mamujoco
-
-    return mamujoco.make_mamujoco(suffix, **options)
-
-
-def _mpe2_simple_spread_factory(**options: Any) -> Any:
-    # Imported here: pettingzoo and mpe2 are optional (the "pettingzoo" extra).
-    from lvmarl.envs.pettingzoo import mpe2_simple_spread_task
-
-    return mpe2_simple_spread_task(**options)

@@ -37,10 +37,14 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from jaxmarl.environments.smax import HeuristicEnemySMAX, Scenario
-from jaxmarl.environments.smax.smax_env import MAP_NAME_TO_SCENARIO
 
 from lvmarl.envs.jaxmarl_adapter import JaxMarlTask
+from lvmarl.envs.jaxmarl_imports import package_inits_deferred
+from lvmarl.envs.options import check_no_obs_options
+
+with package_inits_deferred():
+    from jaxmarl.environments.smax import HeuristicEnemySMAX, Scenario
+    from jaxmarl.environments.smax.smax_env import MAP_NAME_TO_SCENARIO
 
 SMAX_EPISODE_LENGTH = 100
 
@@ -96,8 +100,6 @@ def make_smax(
     obsk: int = 1,
 ) -> JaxMarlTask:
     """The map ``map_name`` as a ``Task`` (discrete actions only, one observation layout)."""
-    from lvmarl.envs.registry import check_no_obs_options
-
     check_no_obs_options(f"smax/{map_name}", obs_mode, obsk)
     if action_space not in ("default", "discrete"):
         raise ValueError(

@@ -35,6 +35,13 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from lvmarl.envs.pettingzoo_adapter import (
+    INSTALL_HINT,
+    check_options,
+    pettingzoo_task,
+    with_episode_length,
+)
+
 PREFIX = "pettingzoo:"
 ENTRY_POINT_GROUP = "lvmarl.envs"
 # Options that set the adapter up (``pettingzoo_task``) instead of reaching the factory.
@@ -201,8 +208,6 @@ def build_env(
     try:
         from pettingzoo import AECEnv, ParallelEnv
     except ImportError:
-        from lvmarl.envs.pettingzoo import INSTALL_HINT
-
         raise ValueError(f"env {name!r} needs pettingzoo: {INSTALL_HINT}") from None
     factory = _factory(name, module, attribute)
     call = _call(module, attribute, options)
@@ -228,8 +233,6 @@ def build_env(
 @functools.cache
 def _probed(reference: EnvReference) -> Any:
     """The task of ``reference``, probed once per process (an environment is built and reset)."""
-    from lvmarl.envs.pettingzoo import pettingzoo_task
-
     env_fn = functools.partial(
         build_env,
         reference.name,
@@ -258,8 +261,6 @@ def make_task(
 ) -> Any:
     """The ``HostTask`` of ``reference`` with the usual task options, checked as a registered
     PettingZoo environment's are (``register_pettingzoo``)."""
-    from lvmarl.envs.pettingzoo import check_options, with_episode_length
-
     task = _probed(reference)
     check_options(task, action_space, obs_mode, obsk)
     return with_episode_length(task, episode_length)

@@ -8,7 +8,7 @@ fewer action dimensions than the widest agent) are excluded through ``dim_mask``
 A sample is ``sample_with(noise(key))``: ``noise`` draws the random numbers a sample is made of
 and reads only the distribution's shapes, so an abstract instance (from ``jax.eval_shape``)
 draws them too. That lets a rollout draw every step's noise before its loop
-(training/rollout.py), with the same numbers as drawing them step by step.
+(rollout/jax_rollout.py), with the same numbers as drawing them step by step.
 """
 
 from __future__ import annotations

@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import lvmarl
-from lvmarl.config import ConfigError
+from lvmarl.config.engine import ConfigError
 from lvmarl.logging.metrics import write_json
 from lvmarl.sweep.plan import Run, Sweep, reproduction
 from lvmarl.sweep.runs import (

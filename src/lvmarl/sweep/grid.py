@@ -17,7 +17,7 @@ import re
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from lvmarl.config import ConfigError
+from lvmarl.config.engine import ConfigError
 
 # The characters a run name keeps; anything else becomes "-" (a "/" of an env name included).
 _UNSAFE = re.compile(r"[^A-Za-z0-9._=,+-]")

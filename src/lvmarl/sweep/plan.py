@@ -13,12 +13,12 @@ from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any, Literal
 
-from lvmarl.config import ConfigError, build, field, load_yaml, parse_assignments
+from lvmarl.config.engine import ConfigError, build, field, load_yaml, parse_assignments
 from lvmarl.sweep.grid import cli_token, expand, run_name, split_values
 from lvmarl.sweep.runs import PENDING, check_run_folder, folder_state
 
 if typing.TYPE_CHECKING:
-    from lvmarl.training.config import TrainConfig
+    from lvmarl.config.train import TrainConfig
 
 LOGS = "logs"
 
@@ -103,7 +103,7 @@ def sweep_values(argv: Sequence[str]) -> dict[str, Any]:
 
 
 def _train_hints() -> dict[str, Any]:
-    from lvmarl.training.config import TrainConfig
+    from lvmarl.config.train import TrainConfig
 
     return typing.get_type_hints(TrainConfig)
 
@@ -129,7 +129,7 @@ def grid_axes(values: Mapping[str, Any]) -> dict[str, list[Any]]:
 
 
 def _build(combo: Mapping[str, Any], swept: Sequence[str]) -> TrainConfig:
-    from lvmarl.training.config import make_config
+    from lvmarl.config.train import make_config
 
     try:
         return make_config(dict(combo))

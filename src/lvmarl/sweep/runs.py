@@ -18,10 +18,10 @@ from dataclasses import fields
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from lvmarl.config import ConfigError, build, load_yaml
+from lvmarl.config.engine import ConfigError, build, load_yaml
 
 if TYPE_CHECKING:
-    from lvmarl.training.config import TrainConfig
+    from lvmarl.config.train import TrainConfig
 
 PENDING = "pending"
 RUNNING = "running"
@@ -72,7 +72,7 @@ def folder_state(path: Path) -> tuple[str, str | None]:
 def check_run_folder(path: Path, config: TrainConfig, given: Mapping[str, Any]) -> None:
     """Refuse (``ConfigError``) a folder at ``path`` that is not a run folder, or that holds a
     run of another configuration than ``config``; ``given`` names the keys the sweep gives."""
-    from lvmarl.training.config import TrainConfig
+    from lvmarl.config.train import TrainConfig
 
     if path.exists() and not path.is_dir():
         raise ConfigError(f"{str(path)!r} is a file, not a run folder; remove it or change out=")

@@ -3,9 +3,12 @@ GAE and runs every update, plus the compiled rollout of JAX environments that fe
 
 ``Learner`` wires the configuration's choices (algorithm, task, networks) into pure functions:
 
-- ``update(state, trajectory)``: values, advantages, the actors' scheme, the critics;
+- ``init(key)``: a fresh ``LearnerState`` of one seed, each optimizer state made by its step's
+  ``init`` (the actors' ``ActorStep``, the critics' ``CriticStep``);
+- ``update(state, trajectory)``: values, advantages, the actors' scheme
+  (``algorithms/schemes.py``), the critics (``algorithms/critic.py``, ``train_critics``);
 - ``rollout(state, rollout_state)``: a JAX task's transitions [T, E, ...] (host tasks produce
-  the same ``Transition`` from Python, ``training/host.py``);
+  the same ``Transition`` from Python, ``rollout/host_rollout.py``);
 - ``run_chunk``: rollout then update, ``iterations`` times, for every seed (JAX tasks);
 - ``act_seeds`` / ``act_recurrent_seeds`` / ``compile_update``: the policy and the update for
   host tasks.
@@ -21,19 +24,18 @@ import jax.numpy as jnp
 import numpy as np
 
 from lvmarl.algorithms import value_norm
-from lvmarl.algorithms.critic import CriticBatch, normalized_targets, value_loss
+from lvmarl.algorithms.batching import default_batch, map_leading
+from lvmarl.algorithms.critic import CriticBatch, make_critic_step, train_critics
 from lvmarl.algorithms.gae import gae
 from lvmarl.algorithms.metrics import UpdateMetrics
-from lvmarl.algorithms.minibatches import run_epochs
-from lvmarl.algorithms.ppo import apply_updates, make_optimizer, make_ppo_step
+from lvmarl.algorithms.ppo import make_optimizer, make_ppo_step
+from lvmarl.algorithms.schemes import init_opt_state, make_actor_scheme
 from lvmarl.algorithms.types import ActorBatch, Chunks, masked_mean, normalize_advantages
+from lvmarl.config.train import TrainConfig
 from lvmarl.envs.base import Observation, Task, agent_states
 from lvmarl.networks.mlp import Actor, Critic
-from lvmarl.training.batching import default_batch, map_leading
-from lvmarl.training.config import TrainConfig
-from lvmarl.training.host import rollout_key
-from lvmarl.training.program_store import ProgramStore, compile_program
-from lvmarl.training.rollout import (
+from lvmarl.rollout.host_rollout import rollout_key
+from lvmarl.rollout.jax_rollout import (
     Evaluation,
     Transition,
     act,
@@ -42,31 +44,9 @@ from lvmarl.training.rollout import (
     recurrent_rollout,
     rollout,
 )
-from lvmarl.training.schemes import make_actor_scheme
+from lvmarl.runs.program_store import ProgramStore, compile_program
+from lvmarl.training.samples import ChunkSamples, StepSamples, step_major
 from lvmarl.training.state import LearnerState, RolloutState
-
-
-def _item_major(x: jax.Array) -> jax.Array:
-    """[T, E, K, ...] -> [K, T*E, ...]: one row of samples per agent (or per critic)."""
-    x = jnp.moveaxis(x, 2, 0)
-    return x.reshape((x.shape[0], -1) + x.shape[3:])
-
-
-def _chunk_major(x: jax.Array, length: int) -> jax.Array:
-    """[T, E, K, ...] -> [K, (T/L)·E, L, ...]: each item's chunks of L consecutive steps of one
-    environment, chunk-major (all environments' first chunks, then their second ...)."""
-    x = x.reshape((x.shape[0] // length, length) + x.shape[1:])  # [T/L, L, E, K, ...]
-    x = jnp.moveaxis(jnp.moveaxis(x, 3, 0), 2, 3)  # [K, T/L, E, L, ...]
-    return x.reshape((x.shape[0], -1) + x.shape[3:])
-
-
-def _step_major(x: jax.Array, steps: int) -> jax.Array:
-    """The inverse of ``_chunk_major``: [K, (T/L)·E, L, ...] -> [T, E, K, ...]."""
-    items, _, length = x.shape[:3]
-    x = x.reshape((items, steps // length, -1) + x.shape[2:])  # [K, T/L, E, L, ...]
-    x = jnp.moveaxis(x, 3, 2)  # [K, T/L, L, E, ...]
-    x = x.reshape((items, steps) + x.shape[3:])  # [K, T, E, ...]
-    return jnp.moveaxis(x, 0, 2)
 
 
 def _stack(trees: list[Any]) -> Any:
@@ -74,8 +54,11 @@ def _stack(trees: list[Any]) -> Any:
 
 
 class Learner:
-    """``init``, ``collect``, ``learn`` and ``iteration`` are pure functions of one seed's state;
-    ``run_chunk`` maps them over the seeds (``batching.map_leading``)."""
+    """``init``, ``rollout``, ``update`` and ``iteration`` are pure functions of one seed's
+    state; ``run_chunk`` maps them over the seeds (``batching.map_leading``).
+
+    MLP or recurrent networks are chosen once here: ``samples`` lays a trajectory out as
+    single steps or as chunks of steps, with the same methods for both."""
 
     def __init__(self, config: TrainConfig, task: Task):
         self.config = config
@@ -109,12 +92,26 @@ class Learner:
             own = task.obs_dim if features is None else len(features)
             self.critic_input_dim = task.state_dim + self.num_agents + own
         self.reports_outcomes = bool(getattr(task, "reports_outcomes", False))
-        self.actor_optimizer = make_optimizer(config.max_grad_norm, config.adam_eps)
-        self.critic_optimizer = make_optimizer(config.max_grad_norm, config.adam_eps)
+        self.samples = (
+            ChunkSamples(config.chunk_length, self.hidden_size)
+            if config.recurrent
+            else StepSamples()
+        )
         self.actor_step = self._make_actor_step()
+        self.critic_step = make_critic_step(
+            self.value,
+            make_optimizer(config.max_grad_norm, config.adam_eps),
+            value_clip=config.value_clip,
+            huber_delta=config.huber_delta,
+            use_clipped=config.use_clipped_value_loss,
+            value_loss_coef=config.value_loss_coef,
+            use_value_norm=config.use_value_norm,
+            epochs=config.critic_epochs,
+            num_minibatches=config.critic_minibatches,
+        )
         self.update_seed_batch = config.update_seed_batch
         # Where the compiled entry points keep their lowered programs between runs (set by
-        # ``train`` for ``lvmarl train``; training/program_store.py); None: traced every time.
+        # ``train`` for ``lvmarl train``; runs/program_store.py); None: traced every time.
         self.programs: ProgramStore | None = None
         self.agent_batch = default_batch()
         self.actor_scheme = make_actor_scheme(
@@ -187,13 +184,14 @@ class Learner:
             return agent_states(observation, self.agent_state_features)
         return observation.global_state[..., None, :]
 
-    def _critic_major(self, x: jax.Array) -> jax.Array:
-        """[T, E, V, ...] -> [C, K·T·E, ...]: each critic's samples, all its channels pooled."""
-        x = _item_major(x)
-        return x.reshape((self.num_critics, -1) + x.shape[2:])
+    def _critic_pooled(self, tree: Any) -> Any:
+        """Value-channel-major samples [V, n, ...] -> [C, K·n, ...]: each critic's samples, its
+        K channels pooled (every leaf of ``tree``)."""
+        return jax.tree.map(lambda x: x.reshape((self.num_critics, -1) + x.shape[2:]), tree)
 
     def _make_actor_step(self):
         c = self.config
+        optimizer = make_optimizer(c.max_grad_norm, c.adam_eps)
         if self.spec.trust_region == "trpo":
             from lvmarl.algorithms.trpo import make_trpo_step
 
@@ -212,7 +210,7 @@ class Learner:
 
             return make_coppo_step(
                 self.policy,
-                self.actor_optimizer,
+                optimizer,
                 shared=self.spec.share_actor,
                 clip=c.clip,
                 clip_others=c.coppo_clip_others,
@@ -223,7 +221,7 @@ class Learner:
             )
         return make_ppo_step(
             self.policy,
-            self.actor_optimizer,
+            optimizer,
             clip=c.clip,
             entropy_coef=c.entropy_coef,
             epochs=c.ppo_epochs,
@@ -232,29 +230,30 @@ class Learner:
 
     # -- state ------------------------------------------------------------------------------
 
-    def _memory(self, steps: int) -> tuple[jax.Array, ...]:
-        """A recurrent network's extra inputs for ``steps`` steps from the zero state: the hidden
-        state [H] and episode-start flags [steps] (nothing for MLPs)."""
-        if not self.recurrent:
-            return ()
-        return jnp.zeros((self.hidden_size,), jnp.float32), jnp.ones((steps,), jnp.float32)
+    # The example inputs are made inside the compiled functions: made when first looked up
+    # under a trace (``init`` inside ``jax.eval_shape``), they would be that trace's tracers.
 
     @functools.cached_property
     def _init_actor(self):
         """key -> one actor parameter set (compiled once)."""
-        lead = (1,) if self.recurrent else ()  # a sequence of one step
-        obs = jnp.zeros(lead + (self.task.obs_dim,), jnp.float32)
-        mask = jnp.ones(lead + (self.task.action_dim,), jnp.float32)
-        memory = self._memory(1)
-        return jax.jit(lambda k: self.actor.init(k, obs, mask, *memory)["params"])
+
+        def init(key):
+            lead = self.samples.init_lead
+            obs = jnp.zeros(lead + (self.task.obs_dim,), jnp.float32)
+            mask = jnp.ones(lead + (self.task.action_dim,), jnp.float32)
+            return self.actor.init(key, obs, mask, *self.samples.memory())["params"]
+
+        return jax.jit(init)
 
     @functools.cached_property
     def _init_critic(self):
         """key -> one critic parameter set (compiled once)."""
-        lead = (1,) if self.recurrent else ()
-        inputs = jnp.zeros(lead + (self.critic_input_dim,), jnp.float32)
-        memory = self._memory(1)
-        return jax.jit(lambda k: self.critic.init(k, inputs, *memory)["params"])
+
+        def init(key):
+            inputs = jnp.zeros(self.samples.init_lead + (self.critic_input_dim,), jnp.float32)
+            return self.critic.init(key, inputs, *self.samples.memory())["params"]
+
+        return jax.jit(init)
 
     def init(self, key: jax.Array) -> LearnerState:
         """A fresh learner state of one seed (the same key also seeds ``init_rollout``).
@@ -282,9 +281,9 @@ class Learner:
         )
         return LearnerState(
             actor_params=actor_params,
-            actor_opt_state=jax.vmap(self.actor_optimizer.init)(actor_params),
+            actor_opt_state=init_opt_state(self.spec, self.actor_step, actor_params),
             critic_params=critic_params,
-            critic_opt_state=jax.vmap(self.critic_optimizer.init)(critic_params),
+            critic_opt_state=jax.vmap(self.critic_step.init)(critic_params),
             value_norm=_stack([value_norm.init()] * self.num_critics),
             key=key,
             iteration=jnp.zeros((), jnp.int32),
@@ -336,25 +335,16 @@ class Learner:
     def _critic_chunks(
         self, inputs: jax.Array, hidden: jax.Array, start: jax.Array, length: int
     ) -> Chunks:
-        """Each critic's chunks of ``length`` steps, its channels pooled as ``_critic_major``
-        pools them: inputs [T, E, V, D], hidden [T, E, V, H] (before each step), start [T, E]
-        -> ``Chunks`` with leading [C, K·(T/L)·E]."""
-        start = jnp.broadcast_to(start[:, :, None], inputs.shape[:3]).astype(jnp.float32)
-        return Chunks(
-            inputs=self._critic_chunked(inputs, length),
-            hidden=self._critic_chunked(hidden, length)[:, :, 0],  # the state before each chunk
-            start=self._critic_chunked(start, length),
-        )
-
-    def _critic_chunked(self, x: jax.Array, length: int) -> jax.Array:
-        """[T, E, V, ...] -> [C, K·(T/L)·E, L, ...]: each critic's chunks, channels pooled."""
-        x = _chunk_major(x, length)
-        return x.reshape((self.num_critics, -1) + x.shape[2:])
+        """Each critic's chunks of ``length`` steps, its channels pooled (``_critic_pooled``):
+        inputs [T, E, V, D], hidden [T, E, V, H] (before each step), start [T, E] -> ``Chunks``
+        with leading [C, K·(T/L)·E]."""
+        chunks = ChunkSamples(length, self.hidden_size).inputs(inputs, hidden, start)
+        return self._critic_pooled(chunks)
 
     def _critic_steps(self, x: jax.Array, steps: int) -> jax.Array:
         """The inverse of ``_critic_chunks`` for outputs [C, K·(T/L)·E, L, ...] ->
         [T, E, V, ...]."""
-        return _step_major(x.reshape((self.value_channels, -1) + x.shape[2:]), steps)
+        return step_major(x.reshape((self.value_channels, -1) + x.shape[2:]), steps)
 
     def _denormalized(self, state: LearnerState, outputs: jax.Array) -> jax.Array:
         """outputs [C, ...] in normalized units with ValueNorm -> raw values [C, ...]."""
@@ -381,7 +371,7 @@ class Learner:
         next_values = self._critic_steps(self._denormalized(state, next_outputs), steps)
         return self._critic_steps(outputs, steps), values, next_values
 
-    def _critic_step(
+    def _critic_hidden_step(
         self, critic_params: Any, observation: Observation, hidden: jax.Array, start: jax.Array
     ) -> jax.Array:
         """A recurrent critic's state after one step of E environments: hidden [E, V, H],
@@ -401,77 +391,15 @@ class Learner:
     def _actor_data(self, transitions: Transition, advantages: jax.Array) -> ActorBatch:
         """Agent-major samples [N, T·E, ...]; advantages: [T, E, N]. Recurrent: agent-major
         chunks [N, (T/L)·E, L, ...] (``Chunks`` observations)."""
-
-        obs = transitions.observation
-        if self.recurrent:
-            length = self.config.chunk_length
-
-            def chunked(x):
-                return _chunk_major(x, length)
-
-            start = jnp.broadcast_to(transitions.start[:, :, None], obs.active.shape)
-            return ActorBatch(
-                obs=Chunks(
-                    inputs=chunked(obs.obs),
-                    hidden=chunked(transitions.actor_hidden)[:, :, 0],
-                    start=chunked(start.astype(jnp.float32)),
-                ),
-                action_mask=chunked(obs.action_mask),
-                actions=chunked(transitions.actions),
-                old_log_prob=chunked(transitions.log_prob),
-                advantage=chunked(advantages),
-                active=chunked(obs.active),
-            )
+        obs, items = transitions.observation, self.samples.items
         return ActorBatch(
-            obs=_item_major(obs.obs),
-            action_mask=_item_major(obs.action_mask),
-            actions=_item_major(transitions.actions),
-            old_log_prob=_item_major(transitions.log_prob),
-            advantage=_item_major(advantages),
-            active=_item_major(obs.active),
+            obs=self.samples.inputs(obs.obs, transitions.actor_hidden, transitions.start),
+            action_mask=items(obs.action_mask),
+            actions=items(transitions.actions),
+            old_log_prob=items(transitions.log_prob),
+            advantage=items(advantages),
+            active=items(obs.active),
         )
-
-    def _critic_update(self, state: LearnerState, batch: CriticBatch, key: jax.Array, lr):
-        """Train each critic (mapped over C) for ``critic_epochs`` × ``critic_minibatches``.
-
-        batch: inputs [C, B, D], old_values [C, B] (normalized units), returns [C, B] (raw).
-        """
-        c = self.config
-
-        def loss_fn(params, norm, mb):
-            values = self.value(params, mb.inputs)
-            targets, norm = normalized_targets(norm, mb.returns, c.use_value_norm)
-            loss = value_loss(
-                values,
-                mb.old_values,
-                targets,
-                c.value_clip,
-                c.huber_delta,
-                c.use_clipped_value_loss,
-            )
-            return c.value_loss_coef * loss, norm
-
-        def train_one(params, opt_state, norm, data, key):
-            def one_minibatch(carry, mb):
-                params, opt_state, norm = carry
-                (loss, norm), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, norm, mb)
-                updates, opt_state = self.critic_optimizer.update(grads, opt_state, params)
-                return (apply_updates(params, updates, lr), opt_state, norm), loss
-
-            (params, opt_state, norm), losses = run_epochs(
-                one_minibatch,
-                (params, opt_state, norm),
-                data,
-                key,
-                c.critic_epochs,
-                c.critic_minibatches,
-            )
-            return params, opt_state, norm, losses.mean()
-
-        keys = jax.random.split(key, self.num_critics)
-        args = (state.critic_params, state.critic_opt_state, state.value_norm, batch, keys)
-        params, opt_state, norm, losses = map_leading(train_one, args, self.agent_batch)
-        return params, opt_state, norm, losses.mean()
 
     def rollout(
         self, state: LearnerState, rollout_state: RolloutState
@@ -482,7 +410,7 @@ class Learner:
         if self.recurrent:
 
             def critic_step(observation, hidden, start):
-                return self._critic_step(state.critic_params, observation, hidden, start)
+                return self._critic_hidden_step(state.critic_params, observation, hidden, start)
 
             rollout_state, transitions = recurrent_rollout(
                 self.task,
@@ -535,19 +463,12 @@ class Learner:
     ) -> CriticBatch:
         """The critics' training data from a trajectory [T, E, ...] and its critic outputs and
         returns [T, E, V] (``advantages``): samples critic-major, in chunks when recurrent."""
-        inputs = self.critic_inputs(trajectory.observation)
-        if self.recurrent:
-            length = self.config.chunk_length
-            tr = trajectory
-            return CriticBatch(
-                inputs=self._critic_chunks(inputs, tr.critic_hidden, tr.start, length),
-                old_values=self._critic_chunked(critic_outputs, length),
-                returns=self._critic_chunked(returns, length),
-            )
+        tr, pooled, items = trajectory, self._critic_pooled, self.samples.items
+        inputs = self.critic_inputs(tr.observation)
         return CriticBatch(
-            inputs=self._critic_major(inputs),
-            old_values=self._critic_major(critic_outputs),
-            returns=self._critic_major(returns),
+            inputs=pooled(self.samples.inputs(inputs, tr.critic_hidden, tr.start)),
+            old_values=pooled(items(critic_outputs)),
+            returns=pooled(items(returns)),
         )
 
     def update(self, state: LearnerState, trajectory: Transition):
@@ -575,8 +496,15 @@ class Learner:
             state.actor_params, state.actor_opt_state, data, order, key_actor, actor_lr
         )
 
-        critic_params, critic_opt, norm, critic_loss = self._critic_update(
-            state, self.critic_batch(tr, critic_outputs, returns), key_critic, critic_lr
+        critic_params, critic_opt, norm, critic_loss = train_critics(
+            self.critic_step,
+            state.critic_params,
+            state.critic_opt_state,
+            state.value_norm,
+            self.critic_batch(tr, critic_outputs, returns),
+            key_critic,
+            critic_lr,
+            self.agent_batch,
         )
 
         env_steps = state.env_steps + tr.reward.size
@@ -729,7 +657,7 @@ class Learner:
                 self.policy_step, self.agent_params(params), obs, hidden, flags, k, deterministic
             )
             if critic is not None:
-                value_hidden = self._critic_step(critic, obs, value_hidden, flags)
+                value_hidden = self._critic_hidden_step(critic, obs, value_hidden, flags)
             return actions, log_prob, hidden, value_hidden
 
         return jax.vmap(one)(
@@ -758,11 +686,14 @@ class Learner:
         episodes: int | None = None,
         deterministic: bool = True,
         outcomes: bool = False,
-    ) -> jax.Array | Evaluation:
+        record: Any = None,
+    ) -> Any:
         """Team returns [S, episodes] of every seed's policies on a JAX task: the policies'
         modes (``deterministic``) or sampled actions; ``episodes`` defaults to
         ``eval_episodes``. With ``outcomes``: an ``Evaluation`` of the returns [S, episodes] and
-        each episode's outcome (fields [S, episodes]; ``eval_outcome_metrics`` summarizes it)."""
+        each episode's outcome (fields [S, episodes]; ``eval_outcome_metrics`` summarizes it).
+        With ``record`` (a function of the environment states, as ``evaluate_episodes`` takes):
+        the ``Evaluation`` and the ``Recording`` of every step, both stacked [S, ...]."""
         episodes = episodes or self.config.eval_episodes
 
         def one(state, key):
@@ -775,8 +706,9 @@ class Learner:
                 deterministic,
                 apply_step=self.policy_step if self.recurrent else None,
                 hidden_size=self.hidden_size,
+                record=record,
             )
-            return result if outcomes else result.returns
+            return result if outcomes or record is not None else result.returns
 
         return map_leading(one, (states, keys))
 

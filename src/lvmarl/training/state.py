@@ -18,8 +18,11 @@ from lvmarl.envs.base import Observation
 
 @struct.dataclass
 class LearnerState:
-    """actor_params / actor_opt_state: leading axis P (N agents, or 1 when shared).
-    critic_params / critic_opt_state / value_norm: leading axis C (1 centralized, or N local).
+    """actor_params / actor_opt_state: leading axis P (N agents, or 1 when shared); the optimizer
+    state is what the actors' step's ``init`` makes (PPO's and CoPPO's Adam; empty, ``()``, for
+    TRPO, whose steps keep none).
+    critic_params / critic_opt_state / value_norm: leading axis C (1 centralized, or N local);
+    the critics' Adam state (``CriticStep.init``).
     key: the update's randomness (agent order, minibatches); iteration, env_steps: counters.
     """
 

@@ -35,9 +35,9 @@ from lvmarl.sweep.runs import read_summary, train_args
 from lvmarl.tune import figures
 from lvmarl.tune.objective import metric_name, score
 from lvmarl.tune.outputs import ENV_STEPS, RUN_DIR, best_trial, write_best, write_trials_csv
-from lvmarl.tune.plan import REPRODUCTION, TunePlan, reproduction
+from lvmarl.tune.plan import TunePlan, reproduction
 from lvmarl.tune.reporter import PROCESS, process_name, trial_environment
-from lvmarl.tune.study import open_study
+from lvmarl.tune.study import REPRODUCTION, open_study
 
 OWNER = "owner"
 HEARTBEAT = "heartbeat"

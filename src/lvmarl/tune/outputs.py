@@ -14,7 +14,7 @@ from typing import Any
 
 import yaml
 
-from lvmarl.config import save_yaml
+from lvmarl.config.engine import save_yaml
 from lvmarl.sweep.grid import cli_token
 from lvmarl.tune.plan import TunePlan
 
@@ -79,7 +79,7 @@ def write_best(plan: TunePlan, trial: Any) -> Path:
     if source is not None and source.is_file():
         shutil.copyfile(source, best / "config.yaml")
     else:
-        from lvmarl.training.config import make_config
+        from lvmarl.config.train import make_config
 
         values = dict(plan.fixed)
         for entry in plan.entries:

@@ -14,15 +14,14 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Literal
 
-from lvmarl.config import ConfigError, build, field, load_yaml, parse_assignments, to_dict
+from lvmarl.config.engine import ConfigError, build, field, load_yaml, parse_assignments, to_dict
 from lvmarl.sweep.grid import cli_token, split_values
 from lvmarl.tune.space import Entry, check_unique, named_space, parse_entry
+from lvmarl.tune.study import STUDY_FILE, check_folder, check_storage
 
 if typing.TYPE_CHECKING:
-    from lvmarl.training.config import TrainConfig
+    from lvmarl.config.train import TrainConfig
 
-STUDY_FILE = "study.db"
-REPRODUCTION = "tune.yaml"
 TRIALS = "trials"
 LOGS = "logs"
 # Keys that change neither a trial's numbers nor its score: a study that differs from the
@@ -151,7 +150,7 @@ def require_optuna() -> None:
 
 
 def _valid_keys() -> list[str]:
-    from lvmarl.training.config import TrainConfig
+    from lvmarl.config.train import TrainConfig
 
     return sorted({f.name for f in fields(TrainConfig)} - {"out"} | set(TUNE_KEYS))
 
@@ -187,7 +186,7 @@ def split_space(values: Mapping[str, Any], space: str) -> tuple[dict[str, Any], 
 
 
 def _algorithms(fixed: Mapping[str, Any], given: Sequence[Entry]) -> list[str]:
-    from lvmarl.training.config import TrainConfig
+    from lvmarl.config.train import TrainConfig
 
     for entry in given:
         if "algo" in entry.keys:
@@ -205,7 +204,7 @@ def _first_point(entries: Sequence[Entry]) -> dict[str, Any]:
 def _check_values(fixed: Mapping[str, Any], entries: Sequence[Entry]) -> TrainConfig:
     """Build the configuration at every choice and both ends of every range (the others at
     their first value) with ``lvmarl train``'s checks; the first point's, with its task."""
-    from lvmarl.training.config import TrainConfig, make_config_and_task
+    from lvmarl.config.train import TrainConfig, make_config_and_task
 
     first = _first_point(entries)
     build(TrainConfig, {**fixed, **first})  # the fixed keys' errors, unprefixed
@@ -278,8 +277,6 @@ def plan_tune(values: Mapping[str, Any]) -> TunePlan:
     study = options.study or out.name
     plan = TunePlan(options, out, fixed, entries, base, storage, study, {})
     plan.identity = _identity(options, fixed, entries, base)
-    from lvmarl.tune.study import check_folder, check_storage
-
     check_folder(plan)
     check_storage(plan)
     return plan

@@ -16,7 +16,7 @@ import socket
 from collections.abc import Mapping
 from typing import Any
 
-from lvmarl.config import ConfigError
+from lvmarl.config.engine import ConfigError
 from lvmarl.tune.objective import evaluation_value, metric_name
 
 STORAGE = "LVMARL_TUNE_STORAGE"

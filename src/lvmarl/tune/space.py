@@ -21,7 +21,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from lvmarl.config import ConfigError, coerce
+from lvmarl.config.engine import ConfigError, coerce
 from lvmarl.sweep.grid import cli_token, split_values
 
 # A range: two numbers and an optional ":log", nothing else (a folder name never matches).
@@ -159,7 +159,7 @@ def named_space(name: str, algo: str) -> dict[str, str]:
 
 
 def _train_hints() -> dict[str, Any]:
-    from lvmarl.training.config import TrainConfig
+    from lvmarl.config.train import TrainConfig
 
     return typing.get_type_hints(TrainConfig)
 
@@ -221,7 +221,7 @@ def _range(name: str, keys: tuple[str, ...], low: Any, high: Any, log: bool) -> 
 def _choice(key: str, value: Any) -> Any:
     """A choice as Optuna holds it: typed as the key (``"false"`` -> ``False``, ``0`` -> ``0.0``
     for a float key), a tuple as its command-line text (``"64,64"``)."""
-    from lvmarl.training.config import TrainConfig
+    from lvmarl.config.train import TrainConfig
 
     typed = coerce(TrainConfig, key, value)
     return cli_token(typed) if isinstance(typed, tuple) else typed

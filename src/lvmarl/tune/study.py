@@ -15,11 +15,17 @@ from typing import TYPE_CHECKING, Any
 
 import yaml
 
-from lvmarl.config import ConfigError
-from lvmarl.tune.plan import REPRODUCTION, STUDY_FILE, TunePlan
+from lvmarl.config.engine import ConfigError
 
 if TYPE_CHECKING:
     import optuna
+
+    from lvmarl.tune.plan import TunePlan
+
+# The study folder's files: the SQLite storage (unless storage= names another) and the
+# ``tune.yaml`` that claims the folder and continues the study.
+STUDY_FILE = "study.db"
+REPRODUCTION = "tune.yaml"
 
 IDENTITY = "lvmarl_tune"
 PRUNING = "lvmarl_tune_pruning"

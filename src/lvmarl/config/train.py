@@ -2,7 +2,7 @@
 
 ``make_config`` builds one; the command line, ``train()`` from Python and a replayed
 ``config.yaml`` all go through it, so the same keys give the same configuration. Defaults are the
-paper's MPE settings (``docs/algorithms.md``, "Defaults and presets"). ``training/presets.py`` holds
+paper's MPE settings (``docs/algorithms.md``, "Defaults and presets"). ``config/presets.py`` holds
 the per-task values of the paper's tables; they apply to every key that is not given explicitly. A
 built configuration holds resolved values only: the task's action space and episode length, and
 an ``update_seed_batch`` chosen for this machine when not given, so that its ``config.yaml``
@@ -16,7 +16,7 @@ from dataclasses import dataclass, replace
 from typing import Any, Literal
 
 from lvmarl.algorithms.registry import ALGORITHMS, AlgorithmSpec
-from lvmarl.config import ConfigError, build, field
+from lvmarl.config.engine import ConfigError, build, field
 
 # CoPPO's ε₂ (docs/algorithms.md says where it comes from)
 COPPO_CLIP_OTHERS = 0.1
@@ -153,7 +153,7 @@ class TrainConfig:
         # Resolved here, so that no configuration (nor its config.yaml) holds a None that
         # another machine would resolve differently.
         if self.update_seed_batch is None:
-            from lvmarl.training.batching import default_batch
+            from lvmarl.algorithms.batching import default_batch
 
             object.__setattr__(self, "update_seed_batch", default_batch())
         if self.share_actor is None and self.algo in ALGORITHMS:
@@ -162,7 +162,7 @@ class TrainConfig:
     @classmethod
     def presets(cls, values: Mapping[str, Any]) -> dict[str, Any]:
         """The preset of the (algo, env) that ``values`` name (the defaults where they do not).
-        ``lvmarl.config.build`` applies it to the keys that ``values`` does not give."""
+        ``lvmarl.config.engine.build`` applies it to the keys that ``values`` does not give."""
         fields = cls.__dataclass_fields__
         algo = str(values.get("algo", fields["algo"].default))
         env = str(values.get("env", fields["env"].default))
@@ -198,9 +198,9 @@ class TrainConfig:
         return tuple(clips[min(k, len(clips) - 1)] for k in range(num_agents))
 
     def validate(self) -> None:
+        from lvmarl.algorithms.schemes import scheme_for
         from lvmarl.envs.registry import available, is_known
         from lvmarl.logging.loggers import check_loggers
-        from lvmarl.training.schemes import scheme_for
 
         # before any folder exists: an unknown logger or a missing package is refused here
         check_loggers(self.logger)
@@ -247,8 +247,8 @@ class TrainConfig:
 
 
 def preset_for(algo: str, env: str) -> dict[str, object]:
-    """The paper's per-task values for ``algo`` on ``env`` (``training/presets.py``)."""
-    from lvmarl.training.presets import preset
+    """The paper's per-task values for ``algo`` on ``env`` (``config/presets.py``)."""
+    from lvmarl.config.presets import preset
 
     return preset(algo, env)
 
@@ -275,16 +275,21 @@ def make_config(values: Mapping[str, Any] | None = None, /, **keys: Any) -> Trai
     return make_config_and_task(values, **keys)[0]
 
 
+def make_task(config: TrainConfig) -> Any:
+    """The configured task (a ``Task``); bad task options raise ValueError."""
+    from lvmarl.envs import make  # it imports JAX
+
+    return make(config.env, **task_options(config))
+
+
 def make_config_and_task(
     values: Mapping[str, Any] | None = None, /, **keys: Any
 ) -> tuple[TrainConfig, Any]:
     """``make_config``, and the task it was checked against (built once, not again for the
     run)."""
     config = build(TrainConfig, {**(values or {}), **keys})
-    from lvmarl.envs import make  # after the keys are checked: it imports JAX
-
     try:
-        task = make(config.env, **task_options(config))
+        task = make_task(config)  # after the keys are checked: it imports JAX
     except ConfigError:
         raise
     except ValueError as error:  # a bad task option, such as env=majority/3

@@ -26,8 +26,8 @@ import numpy as np
 
 from lvmarl.envs.base import Observation, Outcome
 from lvmarl.envs.host import HostEnv, HostTask
-from lvmarl.envs.vector import HostVector
-from lvmarl.training.rollout import Transition
+from lvmarl.rollout.host_vector import HostVector
+from lvmarl.rollout.jax_rollout import Transition
 
 # Environment seeds of different training seeds and evaluations never coincide.
 _SEED_STRIDE = 100_003

@@ -23,12 +23,12 @@ from pathlib import Path
 
 import jax
 
-from lvmarl.training.trusted_folder import make_private_folder, warn_untrusted
+from lvmarl.runs.trusted_folder import make_private_folder, warn_untrusted
 
 # Every program is kept, the small ones too: a run's start makes dozens of small eager
-# operations (the environment's constructor, the evaluation's keys), each compiled in tens of
-# milliseconds and read back in about 2 ms. Kept, they brought a second run of the main job to
-# its first iteration 0.4-0.7 s sooner (docs/performance.md, "Compile time and a second run").
+# operations (the environment's constructor, the evaluation's keys), each compiled in far more
+# time than it takes to read it back, so keeping them brings a second run to its first
+# iteration sooner.
 MIN_COMPILE_SECONDS = 0.0
 
 

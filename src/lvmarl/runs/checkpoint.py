@@ -37,7 +37,7 @@ import jax
 import numpy as np
 
 from lvmarl import __version__
-from lvmarl.config import ConfigError, to_dict
+from lvmarl.config.engine import ConfigError, to_dict
 
 FORMAT = "lvmarl-checkpoint"
 FORMAT_VERSION = 2

@@ -14,30 +14,23 @@ for every map and every algorithm, and its per-map tables for clip-HAPPO and cli
 
 from __future__ import annotations
 
-# task -> (lr_decay, lr, epochs, clip, minibatches, entropy_coef); clip-HAPPO, MLP 128x3
-MAMUJOCO_PPO: dict[str, tuple[bool, float, int, float, int, float]] = {
-    "Ant-4x2": (False, 5e-4, 5, 0.1, 1, 0.0),
-    "Ant-8x1": (False, 1e-3, 5, 0.1, 1, 0.0),
-    "HalfCheetah-2x3": (False, 5e-4, 15, 0.05, 1, 0.01),
-    "HalfCheetah-6x1": (False, 5e-4, 15, 0.05, 1, 0.01),
-    "Humanoid-17x1": (True, 5e-4, 5, 0.1, 1, 0.0),
-    "Walker2d-3x2": (True, 1e-3, 5, 0.05, 2, 0.0),
-    "Walker2d-6x1": (False, 1e-3, 5, 0.05, 2, 0.0),
-    "ManySegmentSwimmer-10x2": (False, 1e-4, 5, 0.15, 1, 1e-6),
-    "ManySegmentSwimmer-20x1": (False, 1e-4, 5, 0.1, 1, 1e-5),
-}
-
-# task -> (critic_lr, critic_epochs, value_clip, kl_threshold); clip-HATRPO
-MAMUJOCO_TRPO: dict[str, tuple[float, int, float, float]] = {
-    "Ant-4x2": (5e-4, 5, 0.2, 5e-3),
-    "Ant-8x1": (5e-4, 5, 0.2, 5e-3),
-    "HalfCheetah-2x3": (5e-4, 5, 0.2, 5e-3),
-    "HalfCheetah-6x1": (5e-4, 5, 0.2, 1e-2),
-    "Humanoid-17x1": (5e-4, 5, 0.2, 1e-2),
-    "Walker2d-3x2": (1e-3, 5, 0.2, 1e-2),
-    "Walker2d-6x1": (5e-4, 5, 0.2, 5e-3),
-    "ManySegmentSwimmer-10x2": (1e-4, 5, 0.15, 1e-2),
-    "ManySegmentSwimmer-20x1": (1e-4, 5, 0.15, 1e-2),
+# The paper's nine MaMuJoCo tasks, the one list of them (``envs/mamujoco.py`` builds exactly
+# these fixed-robot configurations, ``config/experiments.py`` trains them), each with its rows of
+# the paper's two tables:
+#   clip-HAPPO, MLP 128x3: (lr_decay, lr, epochs, clip, minibatches, entropy_coef)
+#   clip-HATRPO:           (critic_lr, critic_epochs, value_clip, kl_threshold)
+MAMUJOCO_TASKS: dict[
+    str, tuple[tuple[bool, float, int, float, int, float], tuple[float, int, float, float]]
+] = {
+    "Ant-4x2": ((False, 5e-4, 5, 0.1, 1, 0.0), (5e-4, 5, 0.2, 5e-3)),
+    "Ant-8x1": ((False, 1e-3, 5, 0.1, 1, 0.0), (5e-4, 5, 0.2, 5e-3)),
+    "HalfCheetah-2x3": ((False, 5e-4, 15, 0.05, 1, 0.01), (5e-4, 5, 0.2, 5e-3)),
+    "HalfCheetah-6x1": ((False, 5e-4, 15, 0.05, 1, 0.01), (5e-4, 5, 0.2, 1e-2)),
+    "Humanoid-17x1": ((True, 5e-4, 5, 0.1, 1, 0.0), (5e-4, 5, 0.2, 1e-2)),
+    "Walker2d-3x2": ((True, 1e-3, 5, 0.05, 2, 0.0), (1e-3, 5, 0.2, 1e-2)),
+    "Walker2d-6x1": ((False, 1e-3, 5, 0.05, 2, 0.0), (5e-4, 5, 0.2, 5e-3)),
+    "ManySegmentSwimmer-10x2": ((False, 1e-4, 5, 0.15, 1, 1e-6), (1e-4, 5, 0.15, 1e-2)),
+    "ManySegmentSwimmer-20x1": ((False, 1e-4, 5, 0.1, 1, 1e-5), (1e-4, 5, 0.15, 1e-2)),
 }
 
 # Common to every MaMuJoCo task (the paper's common table: 20 rollout threads, T = 200).
@@ -130,7 +123,7 @@ def mamujoco(algo: str, task: str) -> dict[str, object]:
         if task.endswith("20x1"):
             values["total_steps"] = 20_000_000
     if algo in TRPO_ALGOS:
-        critic_lr, critic_epochs, value_clip, kl = MAMUJOCO_TRPO[task]
+        critic_lr, critic_epochs, value_clip, kl = MAMUJOCO_TASKS[task][1]
         values.update(
             lr_decay=False,
             critic_lr=critic_lr,
@@ -139,7 +132,7 @@ def mamujoco(algo: str, task: str) -> dict[str, object]:
             kl_threshold=kl,
         )
     else:
-        lr_decay, lr, epochs, clip, minibatches, entropy = MAMUJOCO_PPO[task]
+        lr_decay, lr, epochs, clip, minibatches, entropy = MAMUJOCO_TASKS[task][0]
         values.update(
             lr_decay=lr_decay,
             lr=lr,
@@ -167,7 +160,7 @@ def preset(algo: str, env: str) -> dict[str, object]:
     """Values of the paper's tables for ``algo`` on ``env`` (empty where it has none)."""
     values: dict[str, object] = {}
     family, _, task = env.partition("/")
-    if family == "mamujoco" and task in MAMUJOCO_PPO:
+    if family == "mamujoco" and task in MAMUJOCO_TASKS:
         values.update(mamujoco(algo, task))
     if family == "smax":
         values.update(smax(algo, task))

@@ -12,8 +12,9 @@ agents. Each scheme owns the loops over epochs × minibatches × agents.
 - ``coordinated_update`` (CoPPO): one joint step of all agents per minibatch of joint samples, each
   agent's weight formed from the other agents' current ratios inside the step.
 
-``scheme_for`` names the scheme of an ``AlgorithmSpec`` (or refuses one none implements) and
-``make_actor_scheme`` binds it into one function of the iteration's data. Every scheme reports
+``scheme_for`` names the scheme of an ``AlgorithmSpec`` (or refuses one none implements),
+``make_actor_scheme`` binds it into one function of the iteration's data and ``init_opt_state``
+makes the optimizer state its steps start from. Every scheme reports
 ``UpdateMetrics`` (``lvmarl.algorithms.metrics``): the schemes with an update order (sequential,
 interleaved, and simultaneous in the order 0..N−1) by position and by agent, CoPPO's by agent
 only; the simultaneous schemes have no previous agents' weight, so no weight or factor metrics.
@@ -28,6 +29,7 @@ from typing import Any, Literal
 import jax
 import jax.numpy as jnp
 
+from lvmarl.algorithms.batching import map_leading
 from lvmarl.algorithms.metrics import UpdateMetrics, by_order, reduce_updates
 from lvmarl.algorithms.minibatches import permutation, run_epochs
 from lvmarl.algorithms.registry import AlgorithmSpec, WeightKind
@@ -39,7 +41,6 @@ from lvmarl.algorithms.types import (
     normalize_advantages,
 )
 from lvmarl.algorithms.weights import previous_agents_weight
-from lvmarl.training.batching import map_leading
 
 SchemeName = Literal["sequential", "interleaved", "simultaneous", "coordinated"]
 
@@ -63,6 +64,15 @@ def scheme_for(spec: AlgorithmSpec) -> SchemeName:
         f"no update scheme implements a {spec.update} update with {spec.trust_region} steps, "
         f"weight {spec.weight} and {shared}"
     )
+
+
+def init_opt_state(spec: AlgorithmSpec, step: ActorStep, params: Any) -> Any:
+    """The actors' optimizer state for parameter sets [P, ...], leading [P] as ``params``: one
+    ``step.init`` per set, except for the coordinated scheme's joint step (CoPPO's), whose
+    ``init`` takes every set at once. TRPO's steps keep no state (an empty one)."""
+    if scheme_for(spec) == "coordinated":
+        return step.init(params)
+    return jax.vmap(step.init)(params)
 
 
 def make_actor_scheme(

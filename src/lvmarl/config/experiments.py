@@ -17,13 +17,14 @@ from __future__ import annotations
 
 import math
 import textwrap
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from dataclasses import field as dataclass_field
 from pathlib import Path
 from typing import Any, Literal
 
-from lvmarl.config import ConfigError, build, field
+from lvmarl.config.engine import ConfigError, build, field
+from lvmarl.config.presets import MAMUJOCO_TASKS
 
 BUDGETS = ("small", "medium", "paper", "cpu")
 # The paper trains 1e7 environment steps per run (docs/algorithms.md, "Defaults and presets").
@@ -33,18 +34,11 @@ PAPER_SEEDS = 5
 SEVEN = ("clip_happo", "happo", "clip_hatrpo", "hatrpo", "mappo", "ippo", "coppo")
 SIX = ("clip_happo", "happo", "clip_hatrpo", "mappo", "ippo", "coppo")
 HAPPO_PAIR = ("clip_happo", "happo")
-MAMUJOCO_TASKS = (
-    "Ant-4x2",
-    "Ant-8x1",
-    "HalfCheetah-2x3",
-    "HalfCheetah-6x1",
-    "Humanoid-17x1",
-    "Walker2d-3x2",
-    "Walker2d-6x1",
-    "ManySegmentSwimmer-10x2",
-    "ManySegmentSwimmer-20x1",
-)
 SMAX_MAPS = ("3m", "8m_vs_9m", "27m_vs_30m", "3s5z_vs_3s6z", "6h_vs_8z", "3s_vs_5z", "2M7m_vs_3M8m")
+# budget=small and budget=medium: the steps per seed and the seeds of every training experiment
+# but paper/mamujoco (whose small budget is smaller still)
+SMALL_STEPS, SMALL_SEEDS = 300_000, 3
+MEDIUM_STEPS, MEDIUM_SEEDS = 2_000_000, 3
 # budget=cpu: what docs/results.md shows, sized for one 2-core machine (docs/results.md)
 CPU_STEPS = 1_000_000
 CPU_SEEDS = 2
@@ -135,7 +129,7 @@ def _mpe_panels() -> dict[str, dict[str, Any]]:
     }
 
 
-def _mamujoco_panels(tasks=MAMUJOCO_TASKS) -> dict[str, dict[str, Any]]:
+def _mamujoco_panels(tasks: Iterable[str] = MAMUJOCO_TASKS) -> dict[str, dict[str, Any]]:
     return {task: {"env": f"mamujoco/{task}"} for task in tasks}
 
 
@@ -156,8 +150,8 @@ def _ablation_budgets(paper: tuple[str, ...], medium: str, cpu: Budget) -> dict[
     """The paper's panels at its budget, ``medium`` beside simple_spread below it, and the
     one-machine budget ``cpu``."""
     return {
-        "small": Budget(300_000, 3, panels=("simple_spread",), keys=SMALL_KEYS),
-        "medium": Budget(2_000_000, 3, panels=("simple_spread", medium)),
+        "small": Budget(SMALL_STEPS, SMALL_SEEDS, panels=("simple_spread",), keys=SMALL_KEYS),
+        "medium": Budget(MEDIUM_STEPS, MEDIUM_SEEDS, panels=("simple_spread", medium)),
         "paper": Budget(None, PAPER_SEEDS, panels=paper),
         "cpu": cpu,
     }
@@ -175,14 +169,14 @@ EXPERIMENTS: dict[str, Experiment] = {
             budgets={
                 # measured on 2 shared cores: docs/experiments.md
                 "small": Budget(
-                    300_000,
-                    3,
+                    SMALL_STEPS,
+                    SMALL_SEEDS,
                     panels=("simple_spread-continuous",),
                     keys={**SMALL_KEYS, "algo": list(SIX)},
                 ),
                 "medium": Budget(
-                    2_000_000,
-                    3,
+                    MEDIUM_STEPS,
+                    MEDIUM_SEEDS,
                     panels=("simple_spread-continuous", "simple_spread-discrete"),
                 ),
                 "paper": Budget(PAPER_STEPS, PAPER_SEEDS),
@@ -209,7 +203,9 @@ EXPERIMENTS: dict[str, Experiment] = {
                     keys={"eval_interval": 5, "eval_episodes": 4},
                 ),
                 "medium": Budget(
-                    2_000_000, 3, panels=("Ant-4x2", "HalfCheetah-6x1", "Walker2d-6x1")
+                    MEDIUM_STEPS,
+                    MEDIUM_SEEDS,
+                    panels=("Ant-4x2", "HalfCheetah-6x1", "Walker2d-6x1"),
                 ),
                 # the presets' steps: 1e7, 2e7 for ManySegmentSwimmer-20x1
                 "paper": Budget(None, PAPER_SEEDS),
@@ -230,8 +226,10 @@ EXPERIMENTS: dict[str, Experiment] = {
             panels={m: {"env": f"smax/{m}"} for m in SMAX_MAPS},
             grid={"algo": SEVEN},
             budgets={
-                "small": Budget(300_000, 3, panels=("3m",), keys={**SMALL_KEYS, "algo": list(SIX)}),
-                "medium": Budget(2_000_000, 3, panels=("3m", "8m_vs_9m", "3s_vs_5z")),
+                "small": Budget(
+                    SMALL_STEPS, SMALL_SEEDS, panels=("3m",), keys={**SMALL_KEYS, "algo": list(SIX)}
+                ),
+                "medium": Budget(MEDIUM_STEPS, MEDIUM_SEEDS, panels=("3m", "8m_vs_9m", "3s_vs_5z")),
                 "paper": Budget(PAPER_STEPS, PAPER_SEEDS),
                 "cpu": Budget(
                     CPU_STEPS,
@@ -258,12 +256,14 @@ EXPERIMENTS: dict[str, Experiment] = {
             figure_file="variance_by_position.png",
             budgets={
                 "small": Budget(
-                    300_000,
-                    3,
+                    SMALL_STEPS,
+                    SMALL_SEEDS,
                     panels=("simple_spread",),
                     keys={**SMALL_KEYS, "algo": list(HAPPO_PAIR)},
                 ),
-                "medium": Budget(2_000_000, 3, panels=("simple_spread", "Humanoid-17x1")),
+                "medium": Budget(
+                    MEDIUM_STEPS, MEDIUM_SEEDS, panels=("simple_spread", "Humanoid-17x1")
+                ),
                 "paper": Budget(None, PAPER_SEEDS, panels=VARIANCE_TASKS),
                 "cpu": Budget(
                     CPU_STEPS,
@@ -554,7 +554,7 @@ def _count(values: Mapping[str, Any], key: str) -> int:
 def _steps(spec: Experiment, budget: str) -> str:
     """The steps per seed of ``budget``'s runs: one value, or the range its panels and the
     presets give."""
-    from lvmarl.training.config import TrainConfig, preset_for
+    from lvmarl.config.train import TrainConfig, preset_for
 
     default = TrainConfig.__dataclass_fields__["total_steps"].default
     found, presets = set(), False

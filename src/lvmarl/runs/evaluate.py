@@ -24,12 +24,13 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import jax
 import numpy as np
 
-from lvmarl.config import ConfigError, field
+from lvmarl.config.engine import ConfigError, field
+from lvmarl.config.train import make_task
 from lvmarl.envs.host import is_host
 from lvmarl.logging.animation import (
     AnimationError,
@@ -39,22 +40,13 @@ from lvmarl.logging.animation import (
     write_animation,
 )
 from lvmarl.logging.metrics import write_json
-from lvmarl.training.batching import map_leading
-from lvmarl.training.checkpoint import CheckpointError, Checkpoints, config_digest
-from lvmarl.training.host import Film, HostEvaluator, block_key
+from lvmarl.rollout.host_rollout import Film, HostEvaluator, block_key
+from lvmarl.runs.checkpoint import CheckpointError, Checkpoints, config_digest
+from lvmarl.runs.resume import restore_checkpoint
+from lvmarl.runs.run_folder import load_run_config
+from lvmarl.training.backends import mean_returns, state_shapes
 from lvmarl.training.learner import Learner, eval_outcome_metrics
-from lvmarl.training.loop import (
-    eval_base_key,
-    eval_keys,
-    load_run_config,
-    make_task,
-    mean_returns,
-    restore_checkpoint,
-    seed_ids,
-    seed_keys,
-    state_shapes,
-)
-from lvmarl.training.rollout import evaluate_episodes
+from lvmarl.training.seeds import eval_base_key, eval_keys, seed_ids, seed_keys
 
 # Frames per second of a film unless ``fps=`` says otherwise.
 HOST_FPS = 20
@@ -132,20 +124,7 @@ def _film_mpe(task, learner, states, keys, block, deterministic, s, position, st
     its frames (one per step, at most ``steps``) and its team return."""
 
     def recorded(states, keys):
-        def one(state, key):
-            return evaluate_episodes(
-                task,
-                learner.policy,
-                learner.agent_params(state.actor_params),
-                key,
-                block,
-                deterministic,
-                apply_step=learner.policy_step if learner.recurrent else None,
-                hidden_size=learner.hidden_size,
-                record=_mpe_positions,
-            )
-
-        return map_leading(one, (states, keys))
+        return learner.evaluate_seeds(states, keys, block, deterministic, record=_mpe_positions)
 
     evaluation, recording = jax.device_get(jax.jit(recorded)(states, keys))
     length = int(np.asarray(recording.running)[s, :, position].sum())
@@ -191,6 +170,15 @@ def _gl_hint(error: BaseException) -> str:
     )
 
 
+class _Evaluated(NamedTuple):
+    """An evaluation's returns [S, K], outcome columns per seed (SMAX: win_rate, ...), and the
+    film (frames, episode return, frames per second) when one was asked for."""
+
+    returns: np.ndarray
+    extras: dict[str, np.ndarray]
+    film: tuple[list[np.ndarray], float, int] | None
+
+
 def run_eval(run_dir: str | Path, options: EvalConfig) -> dict[str, Any]:
     """Evaluate the checkpoint of ``run_dir`` that ``options`` names; writes a JSON file (and an
     animation with ``render``) and returns the result. A bad folder, checkpoint or option
@@ -199,115 +187,21 @@ def run_eval(run_dir: str | Path, options: EvalConfig) -> dict[str, Any]:
     run_dir = Path(run_dir)
     config = load_run_config(run_dir, progress=False)
     episodes = options.episodes or config.eval_episodes
-    if options.render:
-        if options.render_episode >= episodes:
-            raise ConfigError(
-                f"render_episode={options.render_episode} is not one of the {episodes} "
-                "episodes evaluated (0 to episodes-1)"
-            )
-        if options.fps is not None:
-            check_fps(options.format, options.fps)
+    _check_render_options(options, episodes)
     if options.render and config.env.startswith("mamujoco/"):
         os.environ.setdefault("MUJOCO_GL", "egl")  # read when the first frame is drawn
     task = make_task(config)
     learner = Learner(config, task)
     seeds = seed_ids(config)
-    if options.render_seed is not None and options.render_seed not in seeds:
-        raise CheckpointError(
-            f"render_seed {options.render_seed} is not a seed of the run; valid choices: "
-            f"{', '.join(map(str, seeds))}"
-        )
-    if options.render and not is_host(task) and _mpe_env(task) is None:
-        raise EvalError(f"render=true films MPE and MuJoCo tasks, not {config.env}")
-    if options.render and is_host(task) and task.make_render_env is None:
-        raise EvalError(f"render=true cannot film {task.name}: it has no renderer")
-    checkpoints = Checkpoints(run_dir, writable=False)
-    try:
-        steps = checkpoints.steps()
-        if not steps:
-            raise CheckpointError(f"run folder {str(run_dir)!r} has no checkpoint to evaluate")
-        step = steps[-1] if options.checkpoint is None else options.checkpoint
-        if step not in steps:
-            raise CheckpointError(
-                f"no checkpoint {step} in {str(checkpoints.directory)!r}; valid choices: "
-                f"{', '.join(map(str, steps))}"
-            )
-        target = state_shapes(learner, task, seed_keys(config))
-        state, meta = restore_checkpoint(checkpoints, step, target, config_digest(config))
-    finally:
-        checkpoints.close()
-    states = state["learner"]
-    block = config.eval_episodes
+    _check_film(options, config, task, seeds)
+    step, state, meta = _restore(run_dir, options, learner, task)
     index = step if options.key is None else options.key
     film_seed = seeds[0] if options.render_seed is None else options.render_seed
-    s_film, j_film = seeds.index(film_seed), options.render_episode
-    film: tuple[list[np.ndarray], float, int] | None = None  # frames, episode return, fps
-    extras: dict[str, np.ndarray] = {}  # outcome columns per seed (SMAX): win_rate, ...
-    if is_host(task):
-        shot = None
-        if options.render:
-            env = _GuardedRender(task.make_render_env())
-            shot = Film(s_film, j_film, env, options.render_steps)
-        try:
-            evaluator = HostEvaluator(
-                task, learner, seeds, block, 0, options.deterministic, eval_base_key(config), shot
-            )
-        except BaseException:
-            if shot is not None:
-                shot.env.close()
-            raise
-        try:
-            if shot is None:
-                returns = evaluator.episode_returns(states.actor_params, index, episodes)
-            else:
-                returns, filmed = evaluator.film_episode(states.actor_params, index, episodes)
-                frames = caption_frames(filmed.frames, filmed.rewards, task.name)
-                film = (frames, filmed.episode_return, options.fps or HOST_FPS)
-        finally:
-            evaluator.close()
-    else:
-        keys = eval_keys(config, index)
-        outcomes = learner.reports_outcomes
-        results = _evaluate_jax(
-            learner, states, keys, block, episodes, options.deterministic, outcomes
-        )
-        if outcomes:
-            extras = {
-                name.removeprefix("eval_"): np.asarray(values)
-                for name, values in jax.device_get(eval_outcome_metrics(results)).items()
-            }
-            results = results.returns
-        returns = np.asarray(results)
-        if options.render:
-            frames, total = _film_mpe(
-                task,
-                learner,
-                states,
-                _block_keys(keys, j_film // block),
-                block,
-                options.deterministic,
-                s_film,
-                j_film % block,
-                options.render_steps,
-            )
-            film = (frames, total, options.fps or MPE_FPS)
-    means = mean_returns(returns)
-    stopped = {entry["index"]: entry for entry in meta.get("stopped", [])}
-    per_seed = []
-    for s, seed in enumerate(seeds):
-        entry = {
-            "seed": seed,
-            "status": "stopped" if s in stopped else "ok",
-            "mean_return": float(means[s]),
-            "std_return": float(np.std(returns[s])),
-            "min_return": float(np.min(returns[s])),
-            "max_return": float(np.max(returns[s])),
-            "returns": [float(r) for r in returns[s]],
-        }
-        entry.update({name: float(values[s]) for name, values in extras.items()})
-        if s in stopped:
-            entry["stopped"] = stopped[s]["reason"]
-        per_seed.append(entry)
+    evaluate = _evaluate_host if is_host(task) else _evaluate_jax_task
+    evaluated = evaluate(
+        learner, state["learner"], index, episodes, options, seeds.index(film_seed)
+    )
+    per_seed = _seed_entries(seeds, evaluated, meta)
     good = [e["mean_return"] for e in per_seed if e["status"] == "ok"]
     wins = [e["win_rate"] for e in per_seed if e["status"] == "ok" and "win_rate" in e]
     mode = "deterministic" if options.deterministic else "stochastic"
@@ -327,21 +221,174 @@ def run_eval(run_dir: str | Path, options: EvalConfig) -> dict[str, Any]:
         "win_rate": float(np.mean(wins)) if wins else None,  # tasks that report outcomes
         "file": str(out / f"{name}.json"),
     }
-    if film is not None:
-        frames, total, fps = film
-        path = out / f"{name}_seed{film_seed}_episode{j_film}.{options.format}"
-        try:
-            write_animation(frames, path, fps)
-        except AnimationError as error:
-            raise EvalError(str(error)) from None
-        result["animation"] = {
-            "file": str(path),
-            "seed": film_seed,
-            "episode": j_film,  # its return is seeds[...]["returns"][episode]
-            "frames": len(frames),
-            "fps": fps,
-            "episode_return": total,
-        }
+    if evaluated.film is not None:
+        path = out / f"{name}_seed{film_seed}_episode{options.render_episode}.{options.format}"
+        result["animation"] = _write_film(evaluated.film, path, film_seed, options.render_episode)
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / f"{name}.json", result)
     return result
+
+
+def _check_render_options(options: EvalConfig, episodes: int) -> None:
+    """Refuse a film of an episode that is not evaluated, or a frame rate the format lacks."""
+    if not options.render:
+        return
+    if options.render_episode >= episodes:
+        raise ConfigError(
+            f"render_episode={options.render_episode} is not one of the {episodes} "
+            "episodes evaluated (0 to episodes-1)"
+        )
+    if options.fps is not None:
+        check_fps(options.format, options.fps)
+
+
+def _check_film(options: EvalConfig, config: Any, task: Any, seeds: list[int]) -> None:
+    """Refuse a film of a seed the run did not train, or of a task that cannot be filmed."""
+    if options.render_seed is not None and options.render_seed not in seeds:
+        raise CheckpointError(
+            f"render_seed {options.render_seed} is not a seed of the run; valid choices: "
+            f"{', '.join(map(str, seeds))}"
+        )
+    if options.render and not is_host(task) and _mpe_env(task) is None:
+        raise EvalError(f"render=true films MPE and MuJoCo tasks, not {config.env}")
+    if options.render and is_host(task) and task.make_render_env is None:
+        raise EvalError(f"render=true cannot film {task.name}: it has no renderer")
+
+
+def _restore(
+    run_dir: Path, options: EvalConfig, learner: Learner, task: Any
+) -> tuple[int, Any, dict[str, Any]]:
+    """The checkpoint ``options`` names (the latest by default): its iteration, state and
+    meta."""
+    config = learner.config
+    checkpoints = Checkpoints(run_dir, writable=False)
+    try:
+        steps = checkpoints.steps()
+        if not steps:
+            raise CheckpointError(f"run folder {str(run_dir)!r} has no checkpoint to evaluate")
+        step = steps[-1] if options.checkpoint is None else options.checkpoint
+        if step not in steps:
+            raise CheckpointError(
+                f"no checkpoint {step} in {str(checkpoints.directory)!r}; valid choices: "
+                f"{', '.join(map(str, steps))}"
+            )
+        target = state_shapes(learner, task, seed_keys(config))
+        state, meta = restore_checkpoint(checkpoints, step, target, config_digest(config))
+    finally:
+        checkpoints.close()
+    return step, state, meta
+
+
+def _evaluate_host(
+    learner: Learner, states: Any, index: int, episodes: int, options: EvalConfig, s_film: int
+) -> _Evaluated:
+    """A host task's evaluation ``index``, filming episode ``render_episode`` of seed index
+    ``s_film`` with ``render``."""
+    task, config = learner.task, learner.config
+    shot = None
+    if options.render:
+        env = _GuardedRender(task.make_render_env())
+        shot = Film(s_film, options.render_episode, env, options.render_steps)
+    try:
+        evaluator = HostEvaluator(
+            task,
+            learner,
+            seed_ids(config),
+            config.eval_episodes,
+            0,
+            options.deterministic,
+            eval_base_key(config),
+            shot,
+        )
+    except BaseException:
+        if shot is not None:
+            shot.env.close()
+        raise
+    try:
+        if shot is None:
+            returns = evaluator.episode_returns(states.actor_params, index, episodes)
+            return _Evaluated(returns, {}, None)
+        returns, filmed = evaluator.film_episode(states.actor_params, index, episodes)
+        frames = caption_frames(filmed.frames, filmed.rewards, task.name)
+        return _Evaluated(returns, {}, (frames, filmed.episode_return, options.fps or HOST_FPS))
+    finally:
+        evaluator.close()
+
+
+def _evaluate_jax_task(
+    learner: Learner, states: Any, index: int, episodes: int, options: EvalConfig, s_film: int
+) -> _Evaluated:
+    """A JAX task's evaluation ``index`` (its outcomes too), filming episode ``render_episode``
+    of seed index ``s_film`` with ``render`` (MPE)."""
+    config, block = learner.config, learner.config.eval_episodes
+    keys = eval_keys(config, index)
+    outcomes = learner.reports_outcomes
+    results = _evaluate_jax(learner, states, keys, block, episodes, options.deterministic, outcomes)
+    extras: dict[str, np.ndarray] = {}
+    if outcomes:
+        extras = {
+            name.removeprefix("eval_"): np.asarray(values)
+            for name, values in jax.device_get(eval_outcome_metrics(results)).items()
+        }
+        results = results.returns
+    film = None
+    if options.render:
+        j_film = options.render_episode
+        frames, total = _film_mpe(
+            learner.task,
+            learner,
+            states,
+            _block_keys(keys, j_film // block),
+            block,
+            options.deterministic,
+            s_film,
+            j_film % block,
+            options.render_steps,
+        )
+        film = (frames, total, options.fps or MPE_FPS)
+    return _Evaluated(np.asarray(results), extras, film)
+
+
+def _seed_entries(
+    seeds: list[int], evaluated: _Evaluated, meta: dict[str, Any]
+) -> list[dict[str, Any]]:
+    """The result's entry of every seed: its returns, their statistics, its outcome columns,
+    and whether the run had stopped it."""
+    returns = evaluated.returns
+    means = mean_returns(returns)
+    stopped = {entry["index"]: entry for entry in meta.get("stopped", [])}
+    per_seed = []
+    for s, seed in enumerate(seeds):
+        entry = {
+            "seed": seed,
+            "status": "stopped" if s in stopped else "ok",
+            "mean_return": float(means[s]),
+            "std_return": float(np.std(returns[s])),
+            "min_return": float(np.min(returns[s])),
+            "max_return": float(np.max(returns[s])),
+            "returns": [float(r) for r in returns[s]],
+        }
+        entry.update({name: float(values[s]) for name, values in evaluated.extras.items()})
+        if s in stopped:
+            entry["stopped"] = stopped[s]["reason"]
+        per_seed.append(entry)
+    return per_seed
+
+
+def _write_film(
+    film: tuple[list[np.ndarray], float, int], path: Path, seed: int, episode: int
+) -> dict[str, Any]:
+    """Write the film's animation to ``path``; returns the result's ``animation`` entry."""
+    frames, total, fps = film
+    try:
+        write_animation(frames, path, fps)
+    except AnimationError as error:
+        raise EvalError(str(error)) from None
+    return {
+        "file": str(path),
+        "seed": seed,
+        "episode": episode,  # its return is seeds[...]["returns"][episode]
+        "frames": len(frames),
+        "fps": fps,
+        "episode_return": total,
+    }

@@ -41,8 +41,8 @@ import jax
 from jax import export
 
 import lvmarl
-from lvmarl.training import tree_description
-from lvmarl.training.trusted_folder import (
+from lvmarl.runs import tree_description
+from lvmarl.runs.trusted_folder import (
     FILE_MODE,
     make_private_folder,
     read_private_file,

@@ -1,0 +1,1 @@
+"""Configuration: the config engine, ``TrainConfig`` with its presets, and the experiment table."""

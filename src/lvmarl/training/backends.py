@@ -1,0 +1,226 @@
+"""The two ways a chunk of iterations runs, behind one ``Backend`` protocol.
+
+``JaxBackend``: a JAX task, where a chunk is one compiled program for all seeds (rollout and
+update, ``iterations`` times). ``HostBackend``: a host task, whose environments are stepped
+from Python (``rollout/host_rollout.py``) before each call of the same compiled update.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any, ClassVar, Protocol
+
+import jax
+import numpy as np
+
+from lvmarl.algorithms.metrics import UpdateMetrics
+from lvmarl.envs.host import is_host
+from lvmarl.envs.snapshot import EnvStateError
+from lvmarl.rollout.host_rollout import HostEvaluator, HostRollout
+from lvmarl.training.learner import Learner, eval_outcome_metrics
+from lvmarl.training.nan_guard import hold_stopped, seed_finite
+
+
+class Backend(Protocol):
+    """What the loop asks of a task's backend. The state is stacked over seeds [S, ...]."""
+
+    kind: ClassVar[str]  # "jax" or "host", recorded in the checkpoints
+    format_version: ClassVar[int]  # of the checkpoints it writes
+    # seconds spent by part (host tasks: the update, the environments, the policy)
+    seconds: dict[str, float]
+    # per-seed evaluation columns beyond the return (eval_win_rate, ...) from the latest
+    # evaluation; empty for tasks that report no outcomes
+    eval_extras: dict[str, np.ndarray]
+
+    def state(self) -> dict[str, Any]:
+        """The checkpointed state: ``{"learner": ..., "rollout": ...}``."""
+        ...
+
+    def load(self, state: dict[str, Any]) -> None:
+        """Continue from ``state`` (one ``state()`` returned, or a checkpoint's)."""
+        ...
+
+    def hold(self, stopped: np.ndarray, previous: dict[str, Any]) -> None:
+        """Put the ``stopped`` seeds [S] back to their slices of ``previous``."""
+        ...
+
+    def finite(self) -> np.ndarray:
+        """[S] bool: every seed's learner state is finite."""
+        ...
+
+    def checkpoint_items(self) -> tuple[dict[str, Any], dict[str, Any]]:
+        """A checkpoint's items beyond the state, and entries for its meta."""
+        ...
+
+    def run(self, iterations: int) -> UpdateMetrics:
+        """Train ``iterations`` iterations; the metrics are [S, iterations, ...] on the host."""
+        ...
+
+    def evaluate(self, index: int) -> np.ndarray:
+        """Evaluation ``index`` (the iteration it follows): the mean return [S] of each seed."""
+        ...
+
+    def close(self) -> None:
+        """Stop the environments' workers, if any."""
+        ...
+
+
+def mean_returns(returns: np.ndarray) -> np.ndarray:
+    """[S, K] episode returns -> [S] means (float64 sums, float32 results)."""
+    return np.asarray(returns, np.float64).mean(axis=1).astype(np.float32)
+
+
+class JaxBackend:
+    """A JAX task: every chunk of iterations is one compiled program for all seeds. Its
+    checkpointed state: the learner states and the rollout states (environments included)."""
+
+    kind = "jax"
+    format_version = 1  # a JAX task's checkpoint has not changed since version 1
+
+    def __init__(self, learner: Learner, keys: jax.Array, chunk_sizes: list[int], eval_key):
+        self.states = learner.init_seeds(keys)
+        self.rollouts = learner.init_rollout_seeds(keys)
+        # one program for every chunk: the last one may be shorter
+        self._chunks = learner.compile_chunks(self.states, self.rollouts, max(chunk_sizes))
+        self._outcomes = learner.reports_outcomes
+        self._evaluate = learner.compile_evaluate(self.states, keys, outcomes=self._outcomes)
+        self._eval_key = eval_key
+        self._seeds = keys.shape[0]
+        self.seconds: dict[str, float] = {}
+        self.eval_extras: dict[str, np.ndarray] = {}
+
+    @staticmethod
+    def state_shapes(learner: Learner, keys: jax.Array) -> dict[str, Any]:
+        """The checkpointed state's shapes and dtypes (nothing is computed)."""
+        return {
+            "learner": jax.eval_shape(jax.vmap(learner.init), keys),
+            "rollout": jax.eval_shape(jax.vmap(learner.init_rollout), keys),
+        }
+
+    def state(self) -> dict[str, Any]:
+        return {"learner": self.states, "rollout": self.rollouts}
+
+    def load(self, state: dict[str, Any]) -> None:
+        self.states, self.rollouts = state["learner"], state["rollout"]
+
+    def hold(self, stopped: np.ndarray, previous: dict[str, Any]) -> None:
+        self.load(hold_stopped(stopped, self.state(), previous))
+
+    def checkpoint_items(self) -> tuple[dict[str, Any], dict[str, Any]]:
+        """Nothing beyond the state: it holds the environments."""
+        return {}, {}
+
+    def finite(self) -> np.ndarray:
+        return seed_finite(self.states)
+
+    def run(self, iterations: int) -> UpdateMetrics:
+        count = np.int32(iterations)
+        self.states, self.rollouts, metrics = self._chunks(self.states, self.rollouts, count)
+        # [S, chunk size, ...] -> the [S, iterations, ...] that ran
+        return jax.tree.map(lambda m: m[:, :iterations], jax.device_get(metrics))
+
+    def evaluate(self, index: int) -> np.ndarray:
+        keys = jax.random.split(jax.random.fold_in(self._eval_key, index), self._seeds)
+        results = self._evaluate(self.states, keys)
+        if not self._outcomes:
+            return mean_returns(results)
+        extras = jax.device_get(eval_outcome_metrics(results))
+        self.eval_extras = {k: np.asarray(v) for k, v in extras.items()}
+        return mean_returns(results.returns)
+
+    def close(self) -> None:
+        pass
+
+
+class HostBackend:
+    """A host task: environments stepped from Python, then the compiled update. Its
+    checkpointed state: the learner states, the action-sampling keys and (recurrent networks)
+    the hidden states, and the environments' complete states as the checkpoint's
+    ``environments`` item where they can be saved (``checkpoint_items``). The environments are
+    created at ``iteration`` (reset seeds derived from the seed and the iteration); a resumed
+    run then puts the saved states back (``resume_environments``)."""
+
+    kind = "host"
+    format_version = 2
+
+    def __init__(
+        self, learner: Learner, task: Any, seeds: list[int], keys: jax.Array, iteration: int = 0
+    ):
+        config = learner.config
+        self.states = learner.init_seeds(keys)
+        self.rollout = HostRollout(task, learner, seeds, keys, config.env_workers, iteration)
+        self.evaluator = HostEvaluator(task, learner, seeds, config.eval_episodes, 0)
+        self.rollout.warm_up(self.states.actor_params, self._critic_params())
+        self.update = learner.compile_update(self.states, self.rollout.trajectory_shapes())
+        self.seconds = {"update": 0.0}
+        self.eval_extras: dict[str, np.ndarray] = {}
+
+    @staticmethod
+    def state_shapes(learner: Learner, keys: jax.Array) -> dict[str, Any]:
+        memory = {}
+        if learner.recurrent:
+            lead = (keys.shape[0], learner.config.n_envs)
+            memory = jax.eval_shape(lambda: learner.fresh_memory(lead))
+        return {
+            "learner": jax.eval_shape(jax.vmap(learner.init), keys),
+            "rollout": {"key": jax.ShapeDtypeStruct(keys.shape, keys.dtype), **memory},
+        }
+
+    def state(self) -> dict[str, Any]:
+        return {"learner": self.states, "rollout": self.rollout.state()}
+
+    def load(self, state: dict[str, Any]) -> None:
+        self.states = state["learner"]
+        self.rollout.load_state(state["rollout"])
+
+    def checkpoint_items(self) -> tuple[dict[str, Any], dict[str, Any]]:
+        """The checkpoint's further items and meta entries: the environments' states, or why
+        they cannot be saved."""
+        try:
+            environments = self.rollout.save_environments()
+        except EnvStateError as error:
+            return {}, {"environments": {"saved": False, "reason": str(error)}}
+        return {"environments": environments}, {"environments": {"saved": True}}
+
+    def resume_environments(self, saved: dict[str, np.ndarray] | None) -> None:
+        """Put the checkpoint's environments back (``checkpoint_items``); None: keep the fresh
+        episodes the environments were created with."""
+        self.rollout.load_environments(saved)
+
+    def _critic_params(self) -> Any:
+        """The critics' parameters where the rollout needs them (recurrent critics)."""
+        return self.states.critic_params if self.rollout.recurrent else None
+
+    def hold(self, stopped: np.ndarray, previous: dict[str, Any]) -> None:
+        self.load(hold_stopped(stopped, self.state(), previous))
+
+    def finite(self) -> np.ndarray:
+        return seed_finite(self.states)
+
+    def run(self, iterations: int) -> UpdateMetrics:
+        metrics = []
+        for _ in range(iterations):
+            trajectory = self.rollout.collect(self.states.actor_params, self._critic_params())
+            start = time.perf_counter()
+            self.states, m = self.update(self.states, trajectory)
+            metrics.append(jax.device_get(m))
+            self.seconds["update"] += time.perf_counter() - start
+        self.seconds.update(self.rollout.seconds)
+        return jax.tree.map(lambda *xs: np.stack(xs, axis=1), *metrics)
+
+    def evaluate(self, index: int) -> np.ndarray:
+        return self.evaluator(self.states.actor_params, index)
+
+    def close(self) -> None:
+        self.rollout.close()
+        self.evaluator.close()
+
+
+def backend_class(task: Any) -> type[JaxBackend] | type[HostBackend]:
+    """The backend a task trains with: host tasks step their environments from Python."""
+    return HostBackend if is_host(task) else JaxBackend
+
+
+def state_shapes(learner: Learner, task: Any, keys: jax.Array) -> dict[str, Any]:
+    """The shapes and dtypes of a run's checkpointed state."""
+    return backend_class(task).state_shapes(learner, keys)
