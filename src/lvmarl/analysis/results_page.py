@@ -36,6 +36,7 @@ from lvmarl.analysis.results_data import (  # noqa: E402
 )
 from lvmarl.analysis.runs import RunError  # noqa: E402
 from lvmarl.config.engine import field  # noqa: E402
+from lvmarl.config.experiments import experiment  # noqa: E402
 
 MACHINE = "one 2-core x86-64 CPU, no GPU (the machine CI runs on), shared with other jobs"
 DIGEST_KEY = "Description"
@@ -305,9 +306,24 @@ def budget_lines(claim: Claim, evidence: Evidence) -> list[str]:
     ]
 
 
+def _not_run_note(claim: Claim) -> str:
+    """Why a claim is not run here: its experiment's expected hours at budget=cpu on this
+    2-core machine, beside the claims that were run first; the commands below run it."""
+    name = claim.sources[-1].experiment
+    hours = experiment(name).budgets["cpu"].hours
+    cost = f"about {hours:g} h" if hours is not None else "hours"
+    return (
+        f"**Why not run.** `{name}` at budget=cpu takes {cost} of a 2-core machine "
+        "(`lvmarl experiment list`), beyond what was run for this page after the first tier; "
+        "the commands under Reproduce train it, and `lvmarl results runs=...` adds it here."
+    )
+
+
 def section(claim: Claim, finding: Finding, figure: Path | None, page: Path, evidence) -> list[str]:
     lines = [f"## {claim.figure}: {claim.title}", ""]
     lines += [f"**Verdict: {finding.verdict}.** {finding.reason}.", ""]
+    if finding.verdict == claim_table.NOT_RUN:
+        lines += [_not_run_note(claim), ""]
     lines += [f"**The paper.** {claim.paper}", ""]
     if finding.lines:
         lines += ["**lvmarl.**", "", *finding.lines, ""]
