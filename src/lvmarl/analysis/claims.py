@@ -598,7 +598,12 @@ CLAIMS: tuple[Claim, ...] = (
         plot="variance",
         judge=judge_unstable(Source("paper/smax", "27m_vs_30m")),
         tier=2,
-        caveats="SMAX against SMAC; 3e5 steps and 1 seed against 1e7.",
+        caveats=(
+            "SMAX against SMAC; 3e5 steps and 1 seed against 1e7. The 8m_vs_9m runs of Fig. 3 "
+            "(clip_happo, happo, mappo; 1e6 steps, 2 seeds; about 2 h more on 2 cores) are not "
+            "run: `lvmarl sweep algo=clip_happo,happo,mappo env=smax/8m_vs_9m total_steps=1000000 "
+            "seeds=2 out=runs/smax-8m` trains them."
+        ),
     ),
     Claim(
         key="fixed_order",
