@@ -48,7 +48,6 @@ def measure(variant: str, keys: dict, repeats: int) -> dict:
     """Each phase of ``variant``'s first iteration (fresh state), in milliseconds."""
     import jax
 
-    from lvmarl.algorithms.critic import train_critics
     from lvmarl.config.engine import build
     from lvmarl.config.train import TrainConfig
     from lvmarl.envs import make
@@ -75,16 +74,7 @@ def measure(variant: str, keys: dict, repeats: int) -> dict:
 
     def critics(state, trajectory, critic_outputs, returns):
         batch = learner.critic_batch(trajectory, critic_outputs, returns)
-        return train_critics(
-            learner.critic_step,
-            state.critic_params,
-            state.critic_opt_state,
-            state.value_norm,
-            batch,
-            state.key,
-            1e-3,
-            learner.agent_batch,
-        )
+        return learner.train_critics(state, batch, state.key, 1e-3)
 
     agent_advantages = jax.numpy.broadcast_to(
         advantages, values_.shape[:-1] + (learner.num_agents,)

@@ -214,7 +214,6 @@ def measure(
     MPE paper setting."""
     import jax
 
-    from lvmarl.algorithms.critic import train_critics
     from lvmarl.envs.host import is_host
 
     config, task, learner = _learner(name, algo, n_envs, rollout_len, preset, store)
@@ -254,16 +253,7 @@ def measure(
         critic_outputs, _, _, returns = learner.advantages(state, trajectory)
         batch = learner.critic_batch(trajectory, critic_outputs, returns)
         _, critic_lr = learner._learning_rates(state.iteration)
-        return train_critics(
-            learner.critic_step,
-            state.critic_params,
-            state.critic_opt_state,
-            state.value_norm,
-            batch,
-            jax.random.PRNGKey(1),
-            critic_lr,
-            learner.agent_batch,
-        )
+        return learner.train_critics(state, batch, jax.random.PRNGKey(1), critic_lr)
 
     critic = jax.jit(critic_only)
     t_values = _timed(advantages, state, trajectory, repeats=repeats)

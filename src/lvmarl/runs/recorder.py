@@ -42,7 +42,9 @@ class RunRecorder:
         self.backend, self.checkpoints, self.writer = backend, checkpoints, writer
         self.progress, self.resume, self.segment = progress, resume, segment
         self.train_seconds = 0.0
-        self.last_checkpoint = resume.step if resume is not None and resume.meta else None
+        self.last_checkpoint = (
+            resume.step if resume is not None and resume.meta is not None else None
+        )
         self.checkpoint_failed: str | None = None
         self._warned_unsaved = False  # the environments cannot be saved (said once)
 

@@ -471,6 +471,20 @@ class Learner:
             returns=pooled(items(returns)),
         )
 
+    def train_critics(self, state: LearnerState, batch: CriticBatch, key: jax.Array, lr):
+        """The critics' epochs × minibatches on ``batch`` (``critic_batch``) from ``state``:
+        (critic params, optimizer state, ValueNorm state, loss []), ``train_critics``'s."""
+        return train_critics(
+            self.critic_step,
+            state.critic_params,
+            state.critic_opt_state,
+            state.value_norm,
+            batch,
+            key,
+            lr,
+            self.agent_batch,
+        )
+
     def update(self, state: LearnerState, trajectory: Transition):
         """One iteration's learning from one seed's trajectory [T, E, ...]: values and GAE,
         every actor (by the algorithm's scheme), then the critics.
@@ -496,15 +510,8 @@ class Learner:
             state.actor_params, state.actor_opt_state, data, order, key_actor, actor_lr
         )
 
-        critic_params, critic_opt, norm, critic_loss = train_critics(
-            self.critic_step,
-            state.critic_params,
-            state.critic_opt_state,
-            state.value_norm,
-            self.critic_batch(tr, critic_outputs, returns),
-            key_critic,
-            critic_lr,
-            self.agent_batch,
+        critic_params, critic_opt, norm, critic_loss = self.train_critics(
+            state, self.critic_batch(tr, critic_outputs, returns), key_critic, critic_lr
         )
 
         env_steps = state.env_steps + tr.reward.size
