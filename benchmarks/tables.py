@@ -100,6 +100,42 @@ def throughput_table(before: dict, after: dict, names: tuple[str, str]) -> str:
     return "\n".join(lines)
 
 
+LEVER_PAIRS = {
+    "agents_vmapped": "the update, every agent's actor step vmapped over the agents",
+    "critic_values": "the advantages, the critics' values vmapped over the critics",
+    "eigen_threads": "48 actor steps, XLA's Eigen single-threaded",
+}
+COMPILE_PAIRS = {
+    "compile_split": "the chunk program's first compile, one LLVM module or 32",
+    "compile_llvm_level": "the chunk program's first compile, LLVM level 1 or 3",
+}
+
+
+def levers_table(levers: dict, name: str) -> str:
+    """``levers.py``'s pairs: each side's median, whether the two compute the same bits, and
+    the actor step's cost by minibatch size."""
+    lines = ["| measured | A | B | bit-identical |", "|---|---|---|---|"]
+    for key, label in LEVER_PAIRS.items():
+        (a, ta), (b, tb) = levers[key]["timings"].items()
+        lines.append(
+            f"| {label} | {a}: {ta['median_ms']:.2f} ms | {b}: {tb['median_ms']:.2f} ms "
+            f"| {'yes' if levers[key]['bit_identical'] else 'no'} |"
+        )
+    for key, label in COMPILE_PAIRS.items():
+        pair = levers[key]
+        (a, sa), (b, sb) = pair["median_seconds"].items()
+        cpu = pair["median_processor_seconds"]
+        lines.append(
+            f"| {label} | {a}: {sa:.1f} s ({cpu[a]:.1f} s of processor) "
+            f"| {b}: {sb:.1f} s ({cpu[b]:.1f} s of processor) "
+            f"| {'yes' if pair['bit_identical'] else 'no'} |"
+        )
+    steps = "; ".join(f"{k}: {v['us_per_step']:.0f} µs" for k, v in levers["actor_step"].items())
+    lines += ["", f"One actor step (forward, backward, Adam, diagnostics): {steps}.", ""]
+    lines.append(f"{_source(levers, name)}")
+    return "\n".join(lines)
+
+
 def section(results: Path = RESULTS) -> str:
     """The whole generated section of docs/performance.md."""
 
@@ -131,6 +167,13 @@ def section(results: Path = RESULTS) -> str:
                 load("sequential.json"),
                 ("sequential-before.json", "sequential.json"),
             ),
+        ]
+    if (results / "levers.json").exists():
+        parts += [
+            "",
+            "### Levers, each an A/B pair in one process (ippo at the settings above)",
+            "",
+            levers_table(load("levers.json"), "levers.json"),
         ]
     return "\n".join(parts) + "\n"
 

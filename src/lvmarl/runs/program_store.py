@@ -42,6 +42,7 @@ from jax import export
 
 import lvmarl
 from lvmarl.runs import tree_description
+from lvmarl.runs.compiler import compile_now
 from lvmarl.runs.trusted_folder import (
     FILE_MODE,
     make_private_folder,
@@ -281,7 +282,7 @@ class ProgramStore:
         structure and shapes as ``args``, returning what ``fn`` returns. In a folder others
         can write to, ``fn`` is compiled directly and nothing is read or written."""
         if not self.trusted():
-            return jax.jit(fn).lower(*args).compile()
+            return compile_now(fn, *args)
         leaves, in_tree = jax.tree.flatten(args)
         path = self._path(name, leaves, in_tree)
         found = self._load(path)
@@ -289,13 +290,13 @@ class ProgramStore:
         if found is not None and found.fits(leaves, in_tree):
             exported, out_tree = found.exported, found.out_tree
             try:
-                compiled = jax.jit(exported.call).lower(*leaves).compile()
+                compiled = compile_now(exported.call, *leaves)
                 self.loaded.append(name)
             except Exception:  # an entry that reads but does not fit: traced again, replaced
                 compiled = None
         if compiled is None:
             exported, out_tree = self._export(fn, leaves, in_tree, path)
-            compiled = jax.jit(exported.call).lower(*leaves).compile()
+            compiled = compile_now(exported.call, *leaves)
 
         def run(*call_args):
             return jax.tree.unflatten(out_tree, compiled(*jax.tree.leaves(call_args)))
@@ -310,4 +311,4 @@ def compile_program(store: ProgramStore | None, name: str, fn: Callable, *args: 
             return store.compile(name, fn, *args)
         except Exception:  # a program jax.export cannot express: compiled as usual
             pass
-    return jax.jit(fn).lower(*args).compile()
+    return compile_now(fn, *args)

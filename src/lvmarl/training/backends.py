@@ -8,6 +8,7 @@ from Python (``rollout/host_rollout.py``) before each call of the same compiled 
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, ClassVar, Protocol
 
 import jax
@@ -78,12 +79,24 @@ class JaxBackend:
     format_version = 1  # a JAX task's checkpoint has not changed since version 1
 
     def __init__(self, learner: Learner, keys: jax.Array, chunk_sizes: list[int], eval_key):
-        self.states = learner.init_seeds(keys)
-        self.rollouts = learner.init_rollout_seeds(keys)
-        # one program for every chunk: the last one may be shorter
-        self._chunks = learner.compile_chunks(self.states, self.rollouts, max(chunk_sizes))
-        self._outcomes = learner.reports_outcomes
-        self._evaluate = learner.compile_evaluate(self.states, keys, outcomes=self._outcomes)
+        # The chunk program needs only the states' shapes, so it is traced and compiled on a
+        # thread of its own while this one makes the states and compiles the evaluation: XLA
+        # compiles without holding the GIL, and the programs share the cores.
+        shapes = self.state_shapes(learner, keys)
+        # the states are stacked on the host (``init_seeds``): no leaf stays weakly typed
+        learner_shapes = jax.tree.map(
+            lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype), shapes["learner"]
+        )
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="lvmarl-compile") as pool:
+            # one program for every chunk: the last one may be shorter
+            chunks = pool.submit(
+                learner.compile_chunks, learner_shapes, shapes["rollout"], max(chunk_sizes)
+            )
+            self.states = learner.init_seeds(keys)
+            self.rollouts = learner.init_rollout_seeds(keys)
+            self._outcomes = learner.reports_outcomes
+            self._evaluate = learner.compile_evaluate(self.states, keys, outcomes=self._outcomes)
+            self._chunks = chunks.result()
         self._eval_key = eval_key
         self._seeds = keys.shape[0]
         self.seconds: dict[str, float] = {}

@@ -22,6 +22,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.extend.core import jaxpr_as_fun
 
 from lvmarl.algorithms import value_norm
 from lvmarl.algorithms.batching import default_batch, map_leading
@@ -44,6 +45,7 @@ from lvmarl.rollout.jax_rollout import (
     recurrent_rollout,
     rollout,
 )
+from lvmarl.runs import compiler
 from lvmarl.runs.program_store import ProgramStore, compile_program
 from lvmarl.training.samples import ChunkSamples, StepSamples, step_major
 from lvmarl.training.state import LearnerState, RolloutState
@@ -268,7 +270,7 @@ class Learner:
     @functools.cached_property
     def _init_program(self):
         if self.programs is None:
-            return jax.jit(self._fresh_state)
+            return compiler.jit(self._fresh_state)
         return compile_program(self.programs, "init", self._fresh_state, jax.random.PRNGKey(0))
 
     def _fresh_state(self, key: jax.Array) -> LearnerState:
@@ -321,8 +323,8 @@ class Learner:
         inputs = self.critic_inputs(observation)  # [..., V, D]
         lead = inputs.shape[:-2]
         inputs = inputs.reshape(lead + (self.num_critics, -1, inputs.shape[-1]))
-        inputs = jnp.moveaxis(inputs, -3, 0)  # [C, ..., K, D]
-        outputs = map_leading(self.value, (state.critic_params, inputs))  # [C, ..., K]
+        inputs = jnp.moveaxis(inputs, -3, 0)  # [C, ..., K, D]; outputs [C, ..., K]
+        outputs = map_leading(self.value, (state.critic_params, inputs), self.agent_batch)
         values = outputs
         if self.config.use_value_norm:
             values = jax.vmap(value_norm.denormalize)(state.value_norm, outputs)
@@ -360,13 +362,15 @@ class Learner:
         steps, length = tr.reward.shape[0], self.config.chunk_length
         inputs = self.critic_inputs(tr.observation)
         chunks = self._critic_chunks(inputs, tr.critic_hidden, tr.start, length)
-        outputs, states = map_leading(self._critic_sequences, (state.critic_params, chunks))
+        outputs, states = map_leading(
+            self._critic_sequences, (state.critic_params, chunks), self.agent_batch
+        )
         after = self._critic_steps(states, steps)  # [T, E, V, H]: the state after each step
         # The successor continues the step's episode: one more step from the state after it.
         final = self._critic_chunks(
             self.critic_inputs(tr.final_observation), after, jnp.zeros_like(tr.start), 1
         )
-        next_outputs = map_leading(self.value, (state.critic_params, final))
+        next_outputs = map_leading(self.value, (state.critic_params, final), self.agent_batch)
         values = self._critic_steps(self._denormalized(state, outputs), steps)
         next_values = self._critic_steps(self._denormalized(state, next_outputs), steps)
         return self._critic_steps(outputs, steps), values, next_values
@@ -378,7 +382,7 @@ class Learner:
         start [E] -> [E, V, H]."""
         inputs = self.critic_inputs(observation)[None]
         chunks = self._critic_chunks(inputs, hidden[None], start[None], 1)
-        _, states = map_leading(self._critic_sequences, (critic_params, chunks))
+        _, states = map_leading(self._critic_sequences, (critic_params, chunks), self.agent_batch)
         return self._critic_steps(states, 1)[0]
 
     def _learning_rates(self, iteration: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -587,12 +591,15 @@ class Learner:
                 lambda carry, _: one_iteration(carry), carry, None, length=iterations
             )
         else:
-            shapes = jax.eval_shape(lambda c: one_iteration(c)[1], carry)
-            buffer = jax.tree.map(lambda s: jnp.zeros((iterations,) + s.shape, s.dtype), shapes)
+            # one trace of the iteration gives the metrics' shapes and the loop's body
+            traced, shapes = jax.make_jaxpr(one_iteration, return_shape=True)(carry)
+            outputs = jax.tree.structure(shapes)
+            buffer = jax.tree.map(lambda s: jnp.zeros((iterations,) + s.shape, s.dtype), shapes[1])
 
             def body(index, loop):
                 carry, buffer = loop
-                carry, metrics = one_iteration(carry)
+                leaves = jaxpr_as_fun(traced)(*jax.tree.leaves(carry))
+                carry, metrics = jax.tree.unflatten(outputs, leaves)
                 buffer = jax.tree.map(lambda b, m: b.at[index].set(m), buffer, metrics)
                 return carry, buffer
 
