@@ -28,7 +28,6 @@ from lvmarl.envs.base import Observation, Outcome
 from lvmarl.envs.host import HostEnv, HostTask
 from lvmarl.rollout.host_vector import HostVector
 from lvmarl.rollout.jax_rollout import Transition
-from lvmarl.runs import compiler
 
 # Environment seeds of different training seeds and evaluations never coincide.
 _SEED_STRIDE = 100_003
@@ -116,7 +115,7 @@ class HostRollout:
             memory = dict(memory, actor_hidden=actor_hidden, critic_hidden=critic_hidden)
             return actions, log_prob, memory, keys
 
-        self._policy_step = compiler.jit(policy_step)
+        self._policy_step = jax.jit(policy_step)
         self.seconds = {"env_step": 0.0, "policy": 0.0}
         shape = (self.seeds, self.length, self.n_envs)
         n, a = task.num_agents, task.action_dim
@@ -326,7 +325,7 @@ class HostEvaluator:
             )  # fmt: skip
             return actions, dict(memory, actor_hidden=hidden), keys
 
-        self._act = compiler.jit(policy)
+        self._act = jax.jit(policy)
 
     def _film_slot(self) -> int:
         assert self.film is not None

@@ -41,7 +41,6 @@ from lvmarl.logging.animation import (
 )
 from lvmarl.logging.metrics import write_json
 from lvmarl.rollout.host_rollout import Film, HostEvaluator, block_key
-from lvmarl.runs import compiler
 from lvmarl.runs.checkpoint import CheckpointError, Checkpoints, config_digest
 from lvmarl.runs.resume import restore_checkpoint
 from lvmarl.runs.run_folder import load_run_config
@@ -127,7 +126,7 @@ def _film_mpe(task, learner, states, keys, block, deterministic, s, position, st
     def recorded(states, keys):
         return learner.evaluate_seeds(states, keys, block, deterministic, record=_mpe_positions)
 
-    evaluation, recording = jax.device_get(compiler.jit(recorded)(states, keys))
+    evaluation, recording = jax.device_get(jax.jit(recorded)(states, keys))
     length = int(np.asarray(recording.running)[s, :, position].sum())
     count = min(length, steps or length)
     positions = np.asarray(recording.states)[s, :count, position]

@@ -42,7 +42,6 @@ from jax import export
 
 import lvmarl
 from lvmarl.runs import tree_description
-from lvmarl.runs.compiler import compile_now
 from lvmarl.runs.trusted_folder import (
     FILE_MODE,
     make_private_folder,
@@ -282,7 +281,7 @@ class ProgramStore:
         structure and shapes as ``args``, returning what ``fn`` returns. In a folder others
         can write to, ``fn`` is compiled directly and nothing is read or written."""
         if not self.trusted():
-            return compile_now(fn, *args)
+            return jax.jit(fn).lower(*args).compile()
         leaves, in_tree = jax.tree.flatten(args)
         path = self._path(name, leaves, in_tree)
         found = self._load(path)
@@ -290,13 +289,13 @@ class ProgramStore:
         if found is not None and found.fits(leaves, in_tree):
             exported, out_tree = found.exported, found.out_tree
             try:
-                compiled = compile_now(exported.call, *leaves)
+                compiled = jax.jit(exported.call).lower(*leaves).compile()
                 self.loaded.append(name)
             except Exception:  # an entry that reads but does not fit: traced again, replaced
                 compiled = None
         if compiled is None:
             exported, out_tree = self._export(fn, leaves, in_tree, path)
-            compiled = compile_now(exported.call, *leaves)
+            compiled = jax.jit(exported.call).lower(*leaves).compile()
 
         def run(*call_args):
             return jax.tree.unflatten(out_tree, compiled(*jax.tree.leaves(call_args)))
@@ -311,4 +310,4 @@ def compile_program(store: ProgramStore | None, name: str, fn: Callable, *args: 
             return store.compile(name, fn, *args)
         except Exception:  # a program jax.export cannot express: compiled as usual
             pass
-    return compile_now(fn, *args)
+    return jax.jit(fn).lower(*args).compile()

@@ -45,7 +45,6 @@ from lvmarl.rollout.jax_rollout import (
     recurrent_rollout,
     rollout,
 )
-from lvmarl.runs import compiler
 from lvmarl.runs.program_store import ProgramStore, compile_program
 from lvmarl.training.samples import ChunkSamples, StepSamples, step_major
 from lvmarl.training.state import LearnerState, RolloutState
@@ -270,7 +269,7 @@ class Learner:
     @functools.cached_property
     def _init_program(self):
         if self.programs is None:
-            return compiler.jit(self._fresh_state)
+            return jax.jit(self._fresh_state)
         return compile_program(self.programs, "init", self._fresh_state, jax.random.PRNGKey(0))
 
     def _fresh_state(self, key: jax.Array) -> LearnerState:
