@@ -23,13 +23,19 @@ whose speed drifts slows every side alike. Each run reports env steps per second
 relative to the peer's median. Without ``--peer-script`` only lvmarl's runs are made.
 
     python benchmarks/peer.py [--variants mappo,ippo,ippo-shared] [--steps 600000]
-        [--repeats 3] [--peer-script PATH --peer-python PYTHON] [--out FILE]
+        [--repeats 3] [--peer-script PATH --peer-python PYTHON] [--baseline-src SRC]
+        [--out FILE]
+
+``--baseline-src`` runs an older lvmarl (for example a ``git worktree`` of an earlier commit,
+its ``src`` folder) after each variant, in the same turns: the before and after of a change
+measured side by side.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -66,17 +72,22 @@ VARIANTS = {
 PEER_OVERRIDES = {"NUM_SEEDS": 1, "WANDB_MODE": "disabled"}
 
 
-def run_lvmarl(variant: str, steps: int) -> dict:
+def run_lvmarl(variant: str, steps: int, source: Path | None = None) -> dict:
     """``lvmarl train`` of ``variant`` for ``steps`` env steps in a fresh process: the
-    training loop's rate (compile and the final evaluation excluded) and its compile time."""
+    training loop's rate (compile and the final evaluation excluded) and its compile time.
+    source: another lvmarl source folder (a checkout's ``src``) to run instead of the
+    installed one; its runs are labelled ``variant@baseline``."""
     keys = {**LVMARL_KEYS, **VARIANTS[variant], "total_steps": steps, "progress": "false"}
     with tempfile.TemporaryDirectory() as folder:
         out = Path(folder) / "run"
         arguments = [f"{k}={v}" for k, v in keys.items()] + [f"out={out}"]
         command = [sys.executable, "-m", "lvmarl.cli", "train", *arguments]
         start = time.perf_counter()
-        done = subprocess.run(command, capture_output=True, text=True, check=False)
+        env = None if source is None else {**os.environ, "PYTHONPATH": str(source)}
+        done = subprocess.run(command, capture_output=True, text=True, check=False, env=env)
         process_seconds = time.perf_counter() - start
+        if source is not None:
+            variant = f"{variant}@baseline"
         if done.returncode:
             return {"side": "lvmarl", "variant": variant, "error": done.stderr[-800:]}
         summary = json.loads((out / "summary.json").read_text())
@@ -186,6 +197,11 @@ def main() -> None:
         action="store_true",
         help="also run the peer with 1 update epoch (to split its rollouts from its update)",
     )
+    parser.add_argument(
+        "--baseline-src",
+        type=Path,
+        help="an older lvmarl's src folder, run in the same turns (variant@baseline)",
+    )
     parser.add_argument("--one-peer", type=Path, help=argparse.SUPPRESS)
     parser.add_argument("--peer-epochs", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -204,8 +220,9 @@ def main() -> None:
                 runs.append(run_peer(args.peer_python, script, args.steps, epochs))
                 print(json.dumps({"repeat": repeat, **runs[-1]}), file=sys.stderr)
         for variant in variants:
-            runs.append(run_lvmarl(variant, args.steps))
-            print(json.dumps({"repeat": repeat, **runs[-1]}), file=sys.stderr)
+            for source in (None, args.baseline_src) if args.baseline_src else (None,):
+                runs.append(run_lvmarl(variant, args.steps, source))
+                print(json.dumps({"repeat": repeat, **runs[-1]}), file=sys.stderr)
     result = {
         **header("peer"),
         "lvmarl_keys": LVMARL_KEYS,
