@@ -30,18 +30,30 @@ def peer_table(before: dict, after: dict, names: tuple[str, str]) -> str:
         "| × peer | compile after (s) | × peer |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
-    variants = [v for v in after["medians"] if v in before["medians"]]
+    # the peer's run with fewer epochs only splits its phases (the phases table)
+    variants = [v for v in after["medians"] if not v.endswith("-epochs")]
     for variant in variants:
-        b, a = before["medians"][variant], after["medians"][variant]
+        a = after["medians"][variant]
+        b = before["medians"].get(variant)
+        old = (
+            [f"{b['env_steps_per_second']:,.0f}", f"{b['rate_vs_peer']:.2f}"]
+            + [f"{b['compile_seconds']:.1f}", f"{b['compile_vs_peer']:.2f}"]
+            if b is not None
+            else ["–"] * 4
+        )
         lines.append(
-            f"| {variant} | {b['env_steps_per_second']:,.0f} | {b['rate_vs_peer']:.2f} "
+            f"| {variant} | {old[0]} | {old[1]} "
             f"| {a['env_steps_per_second']:,.0f} | {a['rate_vs_peer']:.2f} "
-            f"| {b['compile_seconds']:.1f} | {b['compile_vs_peer']:.2f} "
+            f"| {old[2]} | {old[3]} "
             f"| {a['compile_seconds']:.1f} | {a['compile_vs_peer']:.2f} |"
         )
     runs = {v: after["medians"][v]["runs"] for v in after["medians"]}
     lines.append("")
     lines.append(f"Medians of {min(runs.values())}–{max(runs.values())} runs per row.")
+    if any(v.endswith("@baseline") for v in variants):
+        lines.append(
+            "`@baseline`: the older lvmarl source given to `--baseline-src`, run in the same turns."
+        )
     lines.append(f"Before: {_source(before, names[0])} After: {_source(after, names[1])}")
     return "\n".join(lines)
 
