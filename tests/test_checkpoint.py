@@ -290,11 +290,27 @@ def largest_state_file(step_dir: Path) -> Path:
     return max(data, key=os.path.getsize)
 
 
-def flip_bytes(run: Path) -> None:
-    path = largest_state_file(run / "checkpoints" / "8")
-    data = bytearray(path.read_bytes())
-    data[len(data) // 2] ^= 0xFF
-    path.write_bytes(bytes(data))
+def altered_values(run: Path) -> None:
+    """Checkpoint 8 holding other numbers than its checksum records, in files that still
+    decode: its state with one number changed, written back beside its meta as it was. (A
+    flipped byte in the compressed files can land where decompression fails, which is the
+    truncated case's error, depending on where the writer's threads put each array.)"""
+    state, meta = restore(run, 8)
+    state["learner"] = state["learner"].replace(env_steps=state["learner"].env_steps + 1)
+    checkpoints = Checkpoints(run)
+    try:
+        ocp, manager = checkpoints._ocp, checkpoints._manager
+        manager.delete(8)
+        manager.save(
+            8,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)
+            ),
+            force=True,
+        )
+        manager.wait_until_finished()
+    finally:
+        checkpoints.close()
 
 
 def truncate(run: Path) -> None:
@@ -324,7 +340,7 @@ def unfinished(run: Path) -> None:
 
 
 BROKEN = {
-    "corrupted": (flip_bytes, ["checkpoints/8", "checksum does not match", "checkpoint=4"]),
+    "corrupted": (altered_values, ["checkpoints/8", "checksum does not match", "checkpoint=4"]),
     "truncated": (truncate, ["checkpoints/8", "cannot be read", "checkpoint=4"]),
     "foreign version": (foreign_version, ["format version 99", "reads version 1"]),
     "foreign config": (foreign_config, ["another configuration", "config.yaml"]),
