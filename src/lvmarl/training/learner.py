@@ -381,7 +381,7 @@ class Learner:
         start [E] -> [E, V, H]."""
         inputs = self.critic_inputs(observation)[None]
         chunks = self._critic_chunks(inputs, hidden[None], start[None], 1)
-        _, states = map_leading(self._critic_sequences, (critic_params, chunks), self.agent_batch)
+        _, states = map_leading(self._critic_sequences, (critic_params, chunks))
         return self._critic_steps(states, 1)[0]
 
     def _learning_rates(self, iteration: jax.Array) -> tuple[jax.Array, jax.Array]:
