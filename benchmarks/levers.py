@@ -127,9 +127,12 @@ def actor_step(repeats: int) -> dict:
 def _iteration_inputs(learner):
     import jax
 
+    from lvmarl.rollout.acting import Acting
+
     key = jax.random.PRNGKey(0)
     state = learner.init(key)
-    _, trajectory = jax.jit(learner.rollout)(state, learner.init_rollout(key))
+    acting = Acting(learner)
+    _, trajectory = jax.jit(acting.rollout)(state, acting.init_rollout(key))
     return state, trajectory
 
 
@@ -198,14 +201,16 @@ def compile_once(options: dict) -> dict:
     import jax
     import jax.numpy as jnp
 
+    from lvmarl.training.program import TrainingProgram
     from lvmarl.training.seeds import seed_keys
 
     learner = _learner()
+    program = TrainingProgram(learner)
     keys = seed_keys(learner.config)[:1]
-    states, rollouts = learner.init_seeds(keys), learner.init_rollout_seeds(keys)
+    states, rollouts = learner.init_seeds(keys), program.acting.init_rollout_seeds(keys)
 
     def chunk(states, rollouts, count):
-        return learner.run_chunk(states, rollouts, 10, count)
+        return program.run_chunk(states, rollouts, 10, count)
 
     count = jnp.asarray(10, jnp.int32)
     usage = resource.getrusage(resource.RUSAGE_SELF)

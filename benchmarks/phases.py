@@ -52,6 +52,7 @@ def measure(variant: str, keys: dict, repeats: int) -> dict:
     from lvmarl.config.train import TrainConfig
     from lvmarl.envs import make
     from lvmarl.training.learner import Learner
+    from lvmarl.training.program import TrainingProgram
 
     values = {**LVMARL_KEYS, **VARIANTS[variant], **keys}
     values = {k: v for k, v in values.items() if k not in ("seeds", "compile_cache")}
@@ -59,10 +60,11 @@ def measure(variant: str, keys: dict, repeats: int) -> dict:
     config = build(TrainConfig, values)
     task = make(config.env, action_space=config.action_space, episode_length=config.episode_length)
     learner = Learner(config, task)
+    program = TrainingProgram(learner)
     key = jax.random.PRNGKey(0)
     state = learner.init(key)
-    rollout_state = learner.init_rollout(key)
-    _, trajectory = jax.jit(learner.rollout)(state, rollout_state)
+    rollout_state = program.acting.init_rollout(key)
+    _, trajectory = jax.jit(program.acting.rollout)(state, rollout_state)
     critic_outputs, values_, advantages, returns = jax.jit(learner.advantages)(state, trajectory)
 
     def actors(state, trajectory, advantages):
@@ -80,12 +82,12 @@ def measure(variant: str, keys: dict, repeats: int) -> dict:
         advantages, values_.shape[:-1] + (learner.num_agents,)
     )
     phases = {
-        "rollout": (learner.rollout, (state, rollout_state)),
+        "rollout": (program.acting.rollout, (state, rollout_state)),
         "advantages": (learner.advantages, (state, trajectory)),
         "actors": (actors, (state, trajectory, agent_advantages)),
         "critics": (critics, (state, trajectory, critic_outputs, returns)),
         "update": (learner.update, (state, trajectory)),
-        "iteration": (learner.iteration, (state, rollout_state)),
+        "iteration": (program.iteration, (state, rollout_state)),
     }
     result = {"variant": variant, "keys": {**VARIANTS[variant], **keys}}
     compile_seconds = {}

@@ -191,9 +191,12 @@ def second_start(
         seconds = time.perf_counter() - start
         return {"second_start_seconds": round(seconds, 2), "loaded": learner.programs.loaded}
     start = time.perf_counter()  # where lvmarl train's "compiled in" starts
+    from lvmarl.training.program import TrainingProgram
+
     states = learner.init_seeds(keys)
-    rollouts = learner.init_rollout_seeds(keys)
-    learner.compile_chunk(states, rollouts, 1)
+    program = TrainingProgram(learner)
+    rollouts = program.acting.init_rollout_seeds(keys)
+    program.compile_chunk(states, rollouts, 1)
     return {
         "second_start_seconds": round(time.perf_counter() - start, 2),
         "loaded": learner.programs.loaded,
@@ -215,6 +218,7 @@ def measure(
     import jax
 
     from lvmarl.envs.host import is_host
+    from lvmarl.training.program import TrainingProgram
 
     config, task, learner = _learner(name, algo, n_envs, rollout_len, preset, store)
     n_envs, rollout_len = config.n_envs, config.rollout_len
@@ -238,12 +242,13 @@ def measure(
         host.close()
     else:
         host_split = {}
-        rollouts = learner.init_rollout_seeds(keys)
+        program = TrainingProgram(learner)
+        rollouts = program.acting.init_rollout_seeds(keys)
         start = time.perf_counter()
-        learner.compile_chunk(states, rollouts, 1)
+        program.compile_chunk(states, rollouts, 1)
         compile_seconds = time.perf_counter() - start
-        rollout_state = jax.jit(learner.init_rollout)(key)
-        rollout = jax.jit(learner.rollout)
+        rollout_state = jax.jit(program.acting.init_rollout)(key)
+        rollout = jax.jit(program.acting.rollout)
         _, trajectory = rollout(state, rollout_state)
         t_rollout = _timed(rollout, state, rollout_state, repeats=repeats)
     update = jax.jit(learner.update)
@@ -313,6 +318,7 @@ def main() -> None:
         help="each task's own preset for --algo (the paper's SMAC settings for smax/...); "
         "ignores --n-envs and --rollout-len",
     )
+    parser.add_argument("--out", type=Path, help="write the JSON here as well")
     parser.add_argument("--one", help=argparse.SUPPRESS)
     parser.add_argument("--second", help=argparse.SUPPRESS)
     parser.add_argument("--store", default="", help=argparse.SUPPRESS)
@@ -362,13 +368,19 @@ def main() -> None:
     }
     import jax
 
-    machine = {
-        "cpus": os.cpu_count(),
+    sys.path.insert(0, str(Path(__file__).parent))
+    from provenance import header, publish
+
+    result = {
+        **header("scaling"),
         "platform": platform.platform(),
-        "backend": jax.default_backend(),
         "jax": jax.__version__,
+        "algo": args.algo,
+        "preset": args.preset,
+        "results": results,
+        "summary": summary,
     }
-    print(json.dumps({"machine": machine, "results": results, "summary": summary}, indent=2))
+    publish(result, args.out, indent=2)
 
 
 if __name__ == "__main__":

@@ -62,6 +62,7 @@ def prepare(algo: str, setting: str, iterations: int, env: str) -> Prepared:
     from lvmarl.config.train import TrainConfig
     from lvmarl.envs import make
     from lvmarl.training.learner import Learner
+    from lvmarl.training.program import TrainingProgram
 
     values = dict(SETTINGS[setting], algo=algo, env=env, hidden="128,128", ppo_epochs=5)
     values["total_steps"] = values["n_envs"] * values["rollout_len"] * iterations
@@ -70,8 +71,9 @@ def prepare(algo: str, setting: str, iterations: int, env: str) -> Prepared:
     learner = Learner(config, task)
     keys = jax.numpy.stack([jax.random.PRNGKey(i) for i in range(config.seeds)])
     start = time.perf_counter()
-    carry = [learner.init_seeds(keys), learner.init_rollout_seeds(keys)]
-    chunk = learner.compile_chunk(*carry, iterations)
+    program = TrainingProgram(learner)
+    carry = [learner.init_seeds(keys), program.acting.init_rollout_seeds(keys)]
+    chunk = program.compile_chunk(*carry, iterations)
     compile_seconds = time.perf_counter() - start
 
     def run():

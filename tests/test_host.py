@@ -26,6 +26,7 @@ from lvmarl.runs.resume import prepare_resume
 from lvmarl.training import backends
 from lvmarl.training.learner import Learner
 from lvmarl.training.loop import train
+from lvmarl.training.program import TrainingProgram
 
 # jaxmarl's import puts back the process's own sys.stdout/sys.stderr (which would undo capsys
 # inside a test), so the built-in tasks are registered while the module is collected.
@@ -139,10 +140,11 @@ def test_update_is_the_same_for_jax_and_host_trajectories():
     learner = Learner(config, make_task(config))
     keys = jax.numpy.stack([jax.random.PRNGKey(7)])
     states = learner.init_seeds(keys)
-    rollouts = learner.init_rollout_seeds(keys)
+    program = TrainingProgram(learner)
+    rollouts = program.acting.init_rollout_seeds(keys)
 
     # the same transitions, from the JAX rollout, passed through the host path as NumPy
-    _, trajectories = jax.jit(jax.vmap(learner.rollout))(states, rollouts)
+    _, trajectories = jax.jit(jax.vmap(program.acting.rollout))(states, rollouts)
     host_trajectories = jax.tree.map(np.asarray, trajectories)
     update = learner.compile_update(
         states, jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), host_trajectories)
@@ -155,7 +157,7 @@ def test_update_is_the_same_for_jax_and_host_trajectories():
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
     # and the chunk program (rollout and update compiled together) agrees with the two steps
-    chunk = learner.compile_chunk(
+    chunk = program.compile_chunk(
         jax.tree.map(lambda x: x.copy(), states), jax.tree.map(lambda x: x.copy(), rollouts), 1
     )
     from_chunk, _, chunk_metrics = chunk(

@@ -20,6 +20,7 @@ from lvmarl.config.train import TrainConfig, make_config, task_options
 from lvmarl.envs import make
 from lvmarl.rollout.host_rollout import HostRollout
 from lvmarl.training.learner import Learner
+from lvmarl.training.program import TrainingProgram
 from lvmarl.training.samples import step_major
 
 # Episodes of 7 steps in rollouts of 12 with chunks of 4: episodes start inside chunks, at a
@@ -167,8 +168,9 @@ def test_the_same_recurrent_transitions_give_the_same_update_on_both_paths(host_
     learner = learner_for(algo="mappo", env="mpe/simple_spread")  # one actor: a quick compile
     keys = jnp.stack([jax.random.PRNGKey(7)])
     states = learner.init_seeds(keys)
-    rollouts = learner.init_rollout_seeds(keys)
-    _, trajectories = jax.jit(jax.vmap(learner.rollout))(states, rollouts)
+    program = TrainingProgram(learner)
+    rollouts = program.acting.init_rollout_seeds(keys)
+    _, trajectories = jax.jit(jax.vmap(program.acting.rollout))(states, rollouts)
     host_trajectories = jax.tree.map(np.asarray, trajectories)
     # the host rollout's transitions have the same fields, ranks and dtypes
     assert jax.tree.structure(host_layout) == jax.tree.structure(host_trajectories)
@@ -180,7 +182,7 @@ def test_the_same_recurrent_transitions_give_the_same_update_on_both_paths(host_
         states, jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), host_trajectories)
     )
     from_host, host_metrics = update(jax.tree.map(lambda x: x.copy(), states), host_trajectories)
-    chunk = learner.compile_chunk(states, rollouts, 1)
+    chunk = program.compile_chunk(states, rollouts, 1)
     from_chunk, _, chunk_metrics = chunk(
         jax.tree.map(lambda x: x.copy(), states), jax.tree.map(lambda x: x.copy(), rollouts)
     )

@@ -19,8 +19,10 @@ from lvmarl.config.presets import SMAX_RECURRENT
 from lvmarl.config.train import TrainConfig, make_config, preset_for, task_options
 from lvmarl.envs import make
 from lvmarl.networks.mlp import GRU
+from lvmarl.rollout.acting import Acting
 from lvmarl.runs.checkpoint import Checkpoints
 from lvmarl.training.learner import Learner
+from lvmarl.training.program import TrainingProgram
 from lvmarl.training.samples import chunk_major, step_major
 
 # Episodes of 7 steps in rollouts of 12 with chunks of 4: episodes start inside chunks, at a
@@ -94,8 +96,9 @@ def rolled():
     key = jax.random.PRNGKey(0)
     state = jax.jit(learner.init)(key)
     state = state.replace(critic_params=jax.tree.map(lambda x: x + 0.3, state.critic_params))
-    rollout = jax.jit(learner.rollout)
-    rollout_state, _ = rollout(state, jax.jit(learner.init_rollout)(key))
+    acting = Acting(learner)
+    rollout = jax.jit(acting.rollout)
+    rollout_state, _ = rollout(state, jax.jit(acting.init_rollout)(key))
     rollout_state, tr = rollout(state, rollout_state)
     return learner, state, rollout_state, tr
 
@@ -143,8 +146,9 @@ def run_iteration(tmp_path, **values):
     learner = learner_for(**values)
     key = jax.random.PRNGKey(0)
     state = jax.jit(learner.init)(key)
-    rollout_state = jax.jit(learner.init_rollout)(key)
-    new_state, new_rollout, metrics = jax.jit(learner.iteration)(state, rollout_state)
+    program = TrainingProgram(learner)
+    rollout_state = jax.jit(program.acting.init_rollout)(key)
+    new_state, new_rollout, metrics = jax.jit(program.iteration)(state, rollout_state)
     check_iteration(tmp_path, learner, state, new_state, new_rollout, metrics)
     return learner, metrics
 

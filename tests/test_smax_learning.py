@@ -24,6 +24,7 @@ import pytest
 from lvmarl.config.engine import build
 from lvmarl.config.train import TrainConfig, make_task, preset_for
 from lvmarl.training.learner import Learner
+from lvmarl.training.program import TrainingProgram
 
 THRESHOLD = 0.1
 ITERATIONS, CHUNK = 60, 10
@@ -47,8 +48,9 @@ def test_clip_happo_learns_to_win_3m():
     assert config.state == "FP"
     learner = Learner(config, make_task(config))
     keys = jax.random.PRNGKey(config.seed)[None]
-    states, rollouts = learner.init_seeds(keys), learner.init_rollout_seeds(keys)
-    run = learner.compile_chunk(states, rollouts, CHUNK)
+    program = TrainingProgram(learner)
+    states, rollouts = learner.init_seeds(keys), program.acting.init_rollout_seeds(keys)
+    run = program.compile_chunk(states, rollouts, CHUNK)
     wins = []
     for _ in range(ITERATIONS // CHUNK):
         states, rollouts, metrics = run(states, rollouts)

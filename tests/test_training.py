@@ -3,7 +3,7 @@
 Compilation dominates here (tens of seconds per program on two cores), so each distinct program
 is built once: one full run through ``loop.train`` (two seeds) serves the output, determinism
 and replay checks, and every other algorithm and task is smoke-tested by jitting
-``Learner.iteration`` alone (no evaluation program). The replay and the second identical run
+``TrainingProgram.iteration`` alone (no evaluation program). The replay and the second identical run
 hit the session's compilation cache (tests/conftest.py).
 """
 
@@ -25,8 +25,10 @@ from lvmarl.algorithms.schemes import scheme_for
 from lvmarl.algorithms.types import normalize_advantages
 from lvmarl.config.engine import build
 from lvmarl.config.train import TrainConfig, make_task
+from lvmarl.rollout.acting import Acting
 from lvmarl.training.learner import Learner
 from lvmarl.training.loop import train
+from lvmarl.training.program import TrainingProgram
 
 TINY = dict(n_envs=4, rollout_len=25, hidden=(16, 16), ppo_epochs=1, critic_epochs=1)
 BASE_ALGO = "clip_happo"
@@ -205,8 +207,10 @@ def test_a_seed_trained_with_others_has_the_numbers_it_has_alone():
         config = build(TrainConfig, dict(values, seed=first, seeds=seeds))
         learner = Learner(config, make_task(config))
         keys = jax.numpy.stack([jax.random.PRNGKey(first + s) for s in range(seeds)])
-        run = jax.jit(lambda s, r, learner=learner: learner.run_chunk(s, r, 2))
-        states, _, metrics = run(learner.init_seeds(keys), learner.init_rollout_seeds(keys))
+        program = TrainingProgram(learner)
+        run = jax.jit(lambda s, r, program=program: program.run_chunk(s, r, 2))
+        rollouts = program.acting.init_rollout_seeds(keys)
+        states, _, metrics = run(learner.init_seeds(keys), rollouts)
         runs[seeds] = jax.tree.map(np.asarray, (states, metrics))
     together = jax.tree.map(lambda x: x[2], runs[4])
     alone = jax.tree.map(lambda x: x[0], runs[1])
@@ -218,15 +222,16 @@ def test_a_seed_trained_with_others_has_the_numbers_it_has_alone():
 
 
 def iterate(values: dict, count: int = 2):
-    """Jit ``Learner.iteration`` for one seed and run it ``count`` times; returns the learner
-    states, the metrics and the last rollout state."""
+    """Jit ``TrainingProgram.iteration`` for one seed and run it ``count`` times; returns the
+    learner states, the metrics and the last rollout state."""
     config = build(TrainConfig, dict(TINY, total_steps=100 * count, progress=False, **values))
     task = make_task(config)
     learner = Learner(config, task)
     key = jax.random.PRNGKey(0)
     states = [jax.jit(learner.init)(key)]
-    rollout_state = jax.jit(learner.init_rollout)(key)
-    step = jax.jit(learner.iteration)
+    program = TrainingProgram(learner)
+    rollout_state = jax.jit(program.acting.init_rollout)(key)
+    step = jax.jit(program.iteration)
     metrics = []
     for _ in range(count):
         state, rollout_state, m = step(states[-1], rollout_state)
@@ -455,8 +460,9 @@ def test_fp_state_one_critic_valued_per_agent():
     assert learner.critic_input_dim == task.state_dim + n + task.obs_dim
     key = jax.random.PRNGKey(0)
     states = [jax.jit(learner.init)(key)]
-    rollout_state = jax.jit(learner.init_rollout)(key)
-    rollout, update = jax.jit(learner.rollout), jax.jit(learner.update)
+    acting = Acting(learner)
+    rollout_state = jax.jit(acting.init_rollout)(key)
+    rollout, update = jax.jit(acting.rollout), jax.jit(learner.update)
     metrics = []
     for _ in range(2):
         rollout_state, trajectory = rollout(states[-1], rollout_state)
@@ -480,15 +486,16 @@ def test_fp_state_one_critic_valued_per_agent():
 
 
 def test_one_chunk_program_serves_shorter_chunks():
-    """``compile_chunks``: the program of up to 3 iterations, asked for 2, ends where the
-    program of exactly 2 iterations ends, every state and metric the same bits, and its
-    metrics past the count are zeros."""
+    """``TrainingProgram.compile_chunks``: the program of up to 3 iterations, asked for 2, ends
+    where the program of exactly 2 iterations ends, every state and metric the same bits, and
+    its metrics past the count are zeros."""
     config = build(TrainConfig, dict(TINY, algo=BASE_ALGO, env="mpe/simple_spread", seeds=2))
     learner = Learner(config, make_task(config))
     keys = jax.numpy.stack([jax.random.PRNGKey(s) for s in range(2)])
-    states, rollouts = learner.init_seeds(keys), learner.init_rollout_seeds(keys)
-    exact = learner.compile_chunk(states, rollouts, 2)(states, rollouts)
-    upto = learner.compile_chunks(states, rollouts, 3)(states, rollouts, np.int32(2))
+    program = TrainingProgram(learner)
+    states, rollouts = learner.init_seeds(keys), program.acting.init_rollout_seeds(keys)
+    exact = program.compile_chunk(states, rollouts, 2)(states, rollouts)
+    upto = program.compile_chunks(states, rollouts, 3)(states, rollouts, np.int32(2))
     exact, upto = jax.device_get(exact), jax.device_get(upto)
     jax.tree.map(np.testing.assert_array_equal, exact[:2], upto[:2])
     trimmed = jax.tree.map(lambda m: m[:, :2], upto[2])

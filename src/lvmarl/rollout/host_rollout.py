@@ -26,6 +26,7 @@ import numpy as np
 
 from lvmarl.envs.base import Observation, Outcome
 from lvmarl.envs.host import HostEnv, HostTask
+from lvmarl.rollout.acting import Acting, rollout_key
 from lvmarl.rollout.host_vector import HostVector
 from lvmarl.rollout.jax_rollout import Transition
 
@@ -44,12 +45,6 @@ def env_seed(seed: int, env: int, iteration: int = 0) -> int:
 def eval_seed(seed: int, evaluation: int, episode: int) -> int:
     """The reset seed of evaluation episode ``episode`` of evaluation number ``evaluation``."""
     return (_EVAL_OFFSET + (seed * 7919 + evaluation) * _SEED_STRIDE + episode) % (2**31 - 1)
-
-
-def rollout_key(key: jax.Array) -> jax.Array:
-    """The action-sampling key of a seed, the one a JAX task's rollout starts from."""
-    key_env = jax.random.split(key, 4)[3]
-    return jax.random.split(key_env)[1]
 
 
 def _split_seeds(observation: Observation, seeds: int) -> Observation:
@@ -93,26 +88,16 @@ class HostRollout:
         self.observation = _split_seeds(first, self.seeds)
         self.key = jax.vmap(rollout_key)(keys)
         self.recurrent = learner.recurrent
+        acting = Acting(learner)
         # recurrent: the hidden states before the next step and its episode-start flags
-        self.memory = learner.fresh_memory((self.seeds, self.n_envs)) if self.recurrent else {}
+        self.memory = acting.fresh_memory((self.seeds, self.n_envs))
         self._fresh_memory = dict(self.memory)
 
         def policy_step(actor_params, critic_params, observation, memory, keys):
             keys, act_keys = jnp.moveaxis(jax.vmap(jax.random.split)(keys), 1, 0)
-            if not memory:
-                actions, log_prob = learner.act_seeds(actor_params, observation, act_keys, False)
-                return actions, log_prob, memory, keys
-            actions, log_prob, actor_hidden, critic_hidden = learner.act_recurrent_seeds(
-                actor_params,
-                observation,
-                memory["actor_hidden"],
-                memory["start"],
-                act_keys,
-                False,
-                critic_params,
-                memory["critic_hidden"],
+            actions, log_prob, memory = acting.act_seeds(
+                actor_params, observation, memory, act_keys, False, critic_params
             )
-            memory = dict(memory, actor_hidden=actor_hidden, critic_hidden=critic_hidden)
             return actions, log_prob, memory, keys
 
         self._policy_step = jax.jit(policy_step)
@@ -186,7 +171,7 @@ class HostRollout:
 
     def state(self) -> dict[str, Any]:
         """The rollout's own state in a checkpoint: the action-sampling keys ``key`` [S, 2] and,
-        for recurrent networks, the hidden states and start flags (``Learner.fresh_memory``)."""
+        for recurrent networks, the hidden states and start flags (``Acting.fresh_memory``)."""
         return {"key": self.key, **self.memory}
 
     def load_state(self, state: dict[str, Any]) -> None:
@@ -309,21 +294,16 @@ class HostEvaluator:
 
         # recurrent actors: their hidden states and start flags [S, episodes], reset with the
         # environments, carried from step to step (as ``rollout.evaluate_episodes`` does)
-        self._memory = {}
-        if learner.recurrent:
-            memory = learner.fresh_memory((len(seeds), episodes))
-            self._memory = {name: memory[name] for name in ("actor_hidden", "start")}
+        acting = Acting(learner)
+        memory = acting.fresh_memory((len(seeds), episodes))
+        self._memory = {name: memory[name] for name in ("actor_hidden", "start") if memory}
 
         def policy(actor_params, observation, memory, keys):
             keys, act_keys = jnp.moveaxis(jax.vmap(jax.random.split)(keys), 1, 0)
-            if not memory:
-                actions = learner.act_seeds(actor_params, observation, act_keys, deterministic)[0]
-                return actions, memory, keys
-            actions, _, hidden, _ = learner.act_recurrent_seeds(
-                actor_params, observation, memory["actor_hidden"], memory["start"], act_keys,
-                deterministic,
-            )  # fmt: skip
-            return actions, dict(memory, actor_hidden=hidden), keys
+            actions, _, memory = acting.act_seeds(
+                actor_params, observation, memory, act_keys, deterministic
+            )
+            return actions, memory, keys
 
         self._act = jax.jit(policy)
 

@@ -7,6 +7,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from lvmarl.algorithms.types import masked_mean
 from lvmarl.envs.base import Observation, Outcome, StepResult, Task, no_outcome
 
 
@@ -58,6 +59,21 @@ def step_outcome(result: StepResult) -> Outcome:
     if result.outcome is None:
         return no_outcome(result.reward.shape)
     return result.outcome
+
+
+def outcome_means(outcome: Outcome, done: jax.Array) -> dict[str, jax.Array]:
+    """Means over the episodes that ended (``done`` 1, same shape as the outcome's fields) of
+    their win, length and dead fraction; NaN where none ended."""
+
+    def mean(x):
+        value = masked_mean(x.astype(jnp.float32), done)
+        return jnp.where(done.sum() > 0, value, jnp.nan)
+
+    return {
+        "win_rate": mean(outcome.won),
+        "episode_length": mean(outcome.length),
+        "dead_fraction": mean(outcome.dead_fraction),
+    }
 
 
 def agent_noise(

@@ -41,11 +41,12 @@ from lvmarl.logging.animation import (
 )
 from lvmarl.logging.metrics import write_json
 from lvmarl.rollout.host_rollout import Film, HostEvaluator, block_key
+from lvmarl.rollout.jax_evaluation import JaxEvaluator, eval_outcome_metrics
 from lvmarl.runs.checkpoint import CheckpointError, Checkpoints, config_digest
 from lvmarl.runs.resume import restore_checkpoint
 from lvmarl.runs.run_folder import load_run_config
 from lvmarl.training.backends import mean_returns, state_shapes
-from lvmarl.training.learner import Learner, eval_outcome_metrics
+from lvmarl.training.learner import Learner
 from lvmarl.training.seeds import eval_base_key, eval_keys, seed_ids, seed_keys
 
 # Frames per second of a film unless ``fps=`` says otherwise.
@@ -106,7 +107,7 @@ def _block_keys(keys: jax.Array, block: int) -> jax.Array:
 def _evaluate_jax(learner, states, keys, block, episodes, deterministic, outcomes):
     """Returns [S, episodes] (an ``Evaluation`` with ``outcomes``) of a JAX task, in blocks of
     ``block`` episodes, each played by the run's own evaluation program."""
-    evaluate = learner.compile_evaluate(states, keys, block, deterministic, outcomes)
+    evaluate = JaxEvaluator(learner).compile_evaluate(states, keys, block, deterministic, outcomes)
     blocks = [
         jax.device_get(evaluate(states, _block_keys(keys, b))) for b in range(-(-episodes // block))
     ]
@@ -124,7 +125,8 @@ def _film_mpe(task, learner, states, keys, block, deterministic, s, position, st
     its frames (one per step, at most ``steps``) and its team return."""
 
     def recorded(states, keys):
-        return learner.evaluate_seeds(states, keys, block, deterministic, record=_mpe_positions)
+        evaluator = JaxEvaluator(learner)
+        return evaluator.evaluate_seeds(states, keys, block, deterministic, record=_mpe_positions)
 
     evaluation, recording = jax.device_get(jax.jit(recorded)(states, keys))
     length = int(np.asarray(recording.running)[s, :, position].sum())

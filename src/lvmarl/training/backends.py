@@ -17,9 +17,12 @@ import numpy as np
 from lvmarl.algorithms.metrics import UpdateMetrics
 from lvmarl.envs.host import is_host
 from lvmarl.envs.snapshot import EnvStateError
+from lvmarl.rollout.acting import Acting
 from lvmarl.rollout.host_rollout import HostEvaluator, HostRollout
-from lvmarl.training.learner import Learner, eval_outcome_metrics
+from lvmarl.rollout.jax_evaluation import JaxEvaluator, eval_outcome_metrics
+from lvmarl.training.learner import Learner
 from lvmarl.training.nan_guard import hold_stopped, seed_finite
+from lvmarl.training.program import TrainingProgram
 
 
 class Backend(Protocol):
@@ -82,6 +85,8 @@ class JaxBackend:
         # The chunk program needs only the states' shapes, so it is traced and compiled on a
         # thread of its own while this one makes the states and compiles the evaluation: XLA
         # compiles without holding the GIL, and the programs share the cores.
+        acting = Acting(learner)
+        program = TrainingProgram(learner, acting)
         shapes = self.state_shapes(learner, keys)
         # the states are stacked on the host (``init_seeds``): no leaf stays weakly typed
         learner_shapes = jax.tree.map(
@@ -90,12 +95,13 @@ class JaxBackend:
         with ThreadPoolExecutor(max_workers=1, thread_name_prefix="lvmarl-compile") as pool:
             # one program for every chunk: the last one may be shorter
             chunks = pool.submit(
-                learner.compile_chunks, learner_shapes, shapes["rollout"], max(chunk_sizes)
+                program.compile_chunks, learner_shapes, shapes["rollout"], max(chunk_sizes)
             )
             self.states = learner.init_seeds(keys)
-            self.rollouts = learner.init_rollout_seeds(keys)
+            self.rollouts = acting.init_rollout_seeds(keys)
             self._outcomes = learner.reports_outcomes
-            self._evaluate = learner.compile_evaluate(self.states, keys, outcomes=self._outcomes)
+            evaluator = JaxEvaluator(learner)
+            self._evaluate = evaluator.compile_evaluate(self.states, keys, outcomes=self._outcomes)
             self._chunks = chunks.result()
         self._eval_key = eval_key
         self._seeds = keys.shape[0]
@@ -107,7 +113,7 @@ class JaxBackend:
         """The checkpointed state's shapes and dtypes (nothing is computed)."""
         return {
             "learner": jax.eval_shape(jax.vmap(learner.init), keys),
-            "rollout": jax.eval_shape(jax.vmap(learner.init_rollout), keys),
+            "rollout": jax.eval_shape(jax.vmap(Acting(learner).init_rollout), keys),
         }
 
     def state(self) -> dict[str, Any]:
@@ -170,10 +176,8 @@ class HostBackend:
 
     @staticmethod
     def state_shapes(learner: Learner, keys: jax.Array) -> dict[str, Any]:
-        memory = {}
-        if learner.recurrent:
-            lead = (keys.shape[0], learner.config.n_envs)
-            memory = jax.eval_shape(lambda: learner.fresh_memory(lead))
+        lead = (keys.shape[0], learner.config.n_envs)
+        memory = jax.eval_shape(lambda: Acting(learner).fresh_memory(lead))
         return {
             "learner": jax.eval_shape(jax.vmap(learner.init), keys),
             "rollout": {"key": jax.ShapeDtypeStruct(keys.shape, keys.dtype), **memory},

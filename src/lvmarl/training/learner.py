@@ -1,5 +1,5 @@
 """The learner: one compiled function of (learner state, trajectory) that computes values and
-GAE and runs every update, plus the compiled rollout of JAX environments that feeds it.
+GAE and runs every update. JAX and host rollouts meet here: both produce a ``Transition``.
 
 ``Learner`` wires the configuration's choices (algorithm, task, networks) into pure functions:
 
@@ -7,11 +7,11 @@ GAE and runs every update, plus the compiled rollout of JAX environments that fe
   ``init`` (the actors' ``ActorStep``, the critics' ``CriticStep``);
 - ``update(state, trajectory)``: values, advantages, the actors' scheme
   (``algorithms/schemes.py``), the critics (``algorithms/critic.py``, ``train_critics``);
-- ``rollout(state, rollout_state)``: a JAX task's transitions [T, E, ...] (host tasks produce
-  the same ``Transition`` from Python, ``rollout/host_rollout.py``);
-- ``run_chunk``: rollout then update, ``iterations`` times, for every seed (JAX tasks);
-- ``act_seeds`` / ``act_recurrent_seeds`` / ``compile_update``: the policy and the update for
-  host tasks.
+- ``update_seeds`` / ``compile_update``: the update of every seed, compiled for host tasks;
+- the networks (``policy``, ``policy_step``, ``value``, ``critic_hidden_step``) that
+  ``rollout/acting.py`` acts with and ``rollout/jax_evaluation.py`` evaluates.
+
+A JAX task's rollout and update run together in ``training/program.py``.
 """
 
 from __future__ import annotations
@@ -22,7 +22,6 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.extend.core import jaxpr_as_fun
 
 from lvmarl.algorithms import value_norm
 from lvmarl.algorithms.batching import default_batch, map_leading
@@ -31,23 +30,14 @@ from lvmarl.algorithms.gae import gae
 from lvmarl.algorithms.metrics import UpdateMetrics
 from lvmarl.algorithms.ppo import make_optimizer, make_ppo_step
 from lvmarl.algorithms.schemes import init_opt_state, make_actor_scheme
-from lvmarl.algorithms.types import ActorBatch, Chunks, masked_mean, normalize_advantages
+from lvmarl.algorithms.types import ActorBatch, Chunks, normalize_advantages
 from lvmarl.config.train import TrainConfig
 from lvmarl.envs.base import Observation, Task, agent_states
 from lvmarl.networks.mlp import Actor, Critic
-from lvmarl.rollout.host_rollout import rollout_key
-from lvmarl.rollout.jax_rollout import (
-    Evaluation,
-    Transition,
-    act,
-    act_recurrent,
-    evaluate_episodes,
-    recurrent_rollout,
-    rollout,
-)
+from lvmarl.rollout.jax_rollout import Transition, outcome_means
 from lvmarl.runs.program_store import ProgramStore, compile_program
 from lvmarl.training.samples import ChunkSamples, StepSamples, step_major
-from lvmarl.training.state import LearnerState, RolloutState
+from lvmarl.training.state import LearnerState
 
 
 def _stack(trees: list[Any]) -> Any:
@@ -59,7 +49,8 @@ class Learner:
     state; ``run_chunk`` maps them over the seeds (``batching.map_leading``).
 
     MLP or recurrent networks are chosen once here: ``samples`` lays a trajectory out as
-    single steps or as chunks of steps, with the same methods for both."""
+    single steps or as chunks of steps, with the same methods for both, and the trajectory's
+    values are computed step by step or along the chunks."""
 
     def __init__(self, config: TrainConfig, task: Task):
         self.config = config
@@ -93,11 +84,14 @@ class Learner:
             own = task.obs_dim if features is None else len(features)
             self.critic_input_dim = task.state_dim + self.num_agents + own
         self.reports_outcomes = bool(getattr(task, "reports_outcomes", False))
-        self.samples = (
-            ChunkSamples(config.chunk_length, self.hidden_size)
-            if config.recurrent
-            else StepSamples()
-        )
+        # MLP or recurrent, chosen once: how a trajectory is laid out as samples (single steps
+        # or chunks of steps) and how its values are computed
+        if config.recurrent:
+            self.samples = ChunkSamples(config.chunk_length, self.hidden_size)
+            self._trajectory_values = self._recurrent_values
+        else:
+            self.samples = StepSamples()
+            self._trajectory_values = self._step_values
         self.actor_step = self._make_actor_step()
         self.critic_step = make_critic_step(
             self.value,
@@ -166,6 +160,16 @@ class Learner:
     def _critic_sequences(self, params: Any, chunks: Chunks) -> tuple[jax.Array, jax.Array]:
         """A recurrent critic over chunks [B, L, ...]: outputs [B, L] and states [B, L, H]."""
         return self.critic.apply({"params": params}, chunks.inputs, chunks.hidden, chunks.start)
+
+    def critic_hidden_step(
+        self, critic_params: Any, observation: Observation, hidden: jax.Array, start: jax.Array
+    ) -> jax.Array:
+        """A recurrent critic's state after one step of E environments: hidden [E, V, H],
+        start [E] -> [E, V, H]."""
+        inputs = self.critic_inputs(observation)[None]
+        chunks = self._critic_chunks(inputs, hidden[None], start[None], 1)
+        _, states = map_leading(self._critic_sequences, (critic_params, chunks))
+        return self._critic_steps(states, 1)[0]
 
     def agent_params(self, actor_params: Any) -> Any:
         """One parameter set per agent, [N, ...] (the shared set repeated when sharing)."""
@@ -291,29 +295,6 @@ class Learner:
             env_steps=jnp.zeros((), jnp.int32),
         )
 
-    def init_rollout(self, key: jax.Array) -> RolloutState:
-        """The ``E`` freshly reset environments of a JAX task, for the seed ``key``."""
-        key_reset = jax.random.split(jax.random.split(key, 4)[3])[0]
-        env_state, observation = jax.vmap(self.task.reset)(
-            jax.random.split(key_reset, self.config.n_envs)
-        )
-        state = RolloutState(env_state=env_state, observation=observation, key=rollout_key(key))
-        if self.recurrent:
-            state = state.replace(**self.fresh_memory((self.config.n_envs,)))
-        return state
-
-    def fresh_memory(self, lead: tuple[int, ...]) -> dict[str, jax.Array]:
-        """A recurrent rollout's memory where every environment was just reset, for
-        environments of leading shape ``lead`` ([E], or [S, E] on a host task): zero hidden
-        states ``actor_hidden`` [..., N, H] and ``critic_hidden`` [..., V, H], and ``start``
-        [...] 1."""
-        width = self.hidden_size
-        return {
-            "actor_hidden": jnp.zeros(lead + (self.num_agents, width), jnp.float32),
-            "critic_hidden": jnp.zeros(lead + (self.value_channels, width), jnp.float32),
-            "start": jnp.ones(lead, jnp.float32),
-        }
-
     # -- one iteration ----------------------------------------------------------------------
 
     def _values(self, state: LearnerState, observation: Observation) -> tuple[jax.Array, jax.Array]:
@@ -332,6 +313,13 @@ class Learner:
             return jnp.moveaxis(x, 0, -2).reshape(lead + (self.value_channels,))
 
         return channels_last(outputs), channels_last(values)
+
+    def _step_values(self, state: LearnerState, trajectory: Transition):
+        """An MLP critic's outputs, values and the values of each step's true successor, each
+        [T, E, V]."""
+        critic_outputs, values = self._values(state, trajectory.observation)
+        _, next_values = self._values(state, trajectory.final_observation)
+        return critic_outputs, values, next_values
 
     def _critic_chunks(
         self, inputs: jax.Array, hidden: jax.Array, start: jax.Array, length: int
@@ -374,16 +362,6 @@ class Learner:
         next_values = self._critic_steps(self._denormalized(state, next_outputs), steps)
         return self._critic_steps(outputs, steps), values, next_values
 
-    def _critic_hidden_step(
-        self, critic_params: Any, observation: Observation, hidden: jax.Array, start: jax.Array
-    ) -> jax.Array:
-        """A recurrent critic's state after one step of E environments: hidden [E, V, H],
-        start [E] -> [E, V, H]."""
-        inputs = self.critic_inputs(observation)[None]
-        chunks = self._critic_chunks(inputs, hidden[None], start[None], 1)
-        _, states = map_leading(self._critic_sequences, (critic_params, chunks))
-        return self._critic_steps(states, 1)[0]
-
     def _learning_rates(self, iteration: jax.Array) -> tuple[jax.Array, jax.Array]:
         c = self.config
         scale = 1.0
@@ -404,47 +382,11 @@ class Learner:
             active=items(obs.active),
         )
 
-    def rollout(
-        self, state: LearnerState, rollout_state: RolloutState
-    ) -> tuple[RolloutState, Transition]:
-        """``rollout_len`` steps of a JAX task's ``E`` environments under the current policies;
-        transitions [T, E, ...]."""
-        key, key_rollout = jax.random.split(rollout_state.key)
-        if self.recurrent:
-
-            def critic_step(observation, hidden, start):
-                return self._critic_hidden_step(state.critic_params, observation, hidden, start)
-
-            rollout_state, transitions = recurrent_rollout(
-                self.task,
-                self.policy_step,
-                critic_step,
-                self.agent_params(state.actor_params),
-                rollout_state,
-                key_rollout,
-                self.config.rollout_len,
-            )
-            return rollout_state.replace(key=key), transitions
-        env_state, observation, transitions = rollout(
-            self.task,
-            self.policy,
-            self.agent_params(state.actor_params),
-            rollout_state.env_state,
-            rollout_state.observation,
-            key_rollout,
-            self.config.rollout_len,
-        )
-        return RolloutState(env_state=env_state, observation=observation, key=key), transitions
-
     def advantages(self, state: LearnerState, trajectory: Transition):
         """The critics' outputs (normalized units with ValueNorm), denormalized values,
         advantages and returns, each [T, E, V] (one channel per value)."""
         c = self.config
-        if self.recurrent:
-            critic_outputs, values, next_values = self._recurrent_values(state, trajectory)
-        else:
-            critic_outputs, values = self._values(state, trajectory.observation)
-            _, next_values = self._values(state, trajectory.final_observation)
+        critic_outputs, values, next_values = self._trajectory_values(state, trajectory)
 
         def per_critic(x):
             return jnp.broadcast_to(x[..., None], values.shape)
@@ -530,7 +472,7 @@ class Learner:
             env_steps=env_steps,
         )
         if self.reports_outcomes:
-            scalars.update(_outcome_metrics(tr.outcome, done))
+            scalars.update(outcome_means(tr.outcome, done))
         metrics = UpdateMetrics(scalars, actor_metrics.by_position, actor_metrics.by_agent)
         new_state = state.replace(
             actor_params=actor_params,
@@ -544,138 +486,16 @@ class Learner:
         )
         return new_state, metrics
 
-    def iteration(self, state: LearnerState, rollout_state: RolloutState):
-        """One training iteration of one seed on a JAX task: (state, rollout_state, metrics)."""
-        rollout_state, trajectory = self.rollout(state, rollout_state)
-        state, metrics = self.update(state, trajectory)
-        return state, rollout_state, metrics
-
     # -- compiled entry points (mapped over seeds) -----------------------------------------
 
     def update_seeds(self, states: LearnerState, trajectories: Transition):
         """``update`` for every seed: states [S, ...], trajectories [S, T, E, ...]."""
         return map_leading(self.update, (states, trajectories), self.update_seed_batch)
 
-    def run_chunk(
-        self,
-        states: LearnerState,
-        rollout_states: RolloutState,
-        iterations: int,
-        count: jax.Array | None = None,
-    ):
-        """``iterations`` iterations of every seed [S, ...] of a JAX task; metrics
-        [S, iterations, ...].
-
-        count: a traced int32 ≤ ``iterations``: only the first ``count`` iterations run (a
-        loop with a dynamic trip count), and the metrics past them are zeros. One compiled
-        program then serves every chunk of up to ``iterations`` iterations, the shorter last
-        chunk of a run included, with the same numbers as the program of that length.
-
-        Each iteration maps ``iteration`` (rollout, then update) over the seeds,
-        ``update_seed_batch`` at a time: on a CPU one seed after another, so that only one
-        seed's trajectory is held at a time and a seed computes what it computes alone
-        (the same numbers in the default build; docs/performance.md, "Choices made for the
-        CPU").
-        """
-
-        def one_iteration(carry):
-            states, rollout_states, metrics = map_leading(
-                self.iteration, carry, self.update_seed_batch
-            )
-            return (states, rollout_states), metrics
-
-        carry = (states, rollout_states)
-        if count is None:
-            carry, metrics = jax.lax.scan(
-                lambda carry, _: one_iteration(carry), carry, None, length=iterations
-            )
-        else:
-            # one trace of the iteration gives the metrics' shapes and the loop's body
-            traced, shapes = jax.make_jaxpr(one_iteration, return_shape=True)(carry)
-            outputs = jax.tree.structure(shapes)
-            buffer = jax.tree.map(lambda s: jnp.zeros((iterations,) + s.shape, s.dtype), shapes[1])
-
-            def body(index, loop):
-                carry, buffer = loop
-                leaves = jaxpr_as_fun(traced)(*jax.tree.leaves(carry))
-                carry, metrics = jax.tree.unflatten(outputs, leaves)
-                buffer = jax.tree.map(lambda b, m: b.at[index].set(m), buffer, metrics)
-                return carry, buffer
-
-            carry, metrics = jax.lax.fori_loop(0, count, body, (carry, buffer))
-        states, rollout_states = carry
-        return states, rollout_states, jax.tree.map(lambda m: jnp.swapaxes(m, 0, 1), metrics)
-
-    def compile_chunk(self, states: LearnerState, rollout_states: RolloutState, iterations: int):
-        """Compile ``run_chunk`` ahead of time (so compile time is measured apart). The input
-        states stay valid (no buffer donation): the loop keeps them as every seed's last good
-        state until the chunk's numbers are checked."""
-
-        def chunk(states, rollout_states):
-            return self.run_chunk(states, rollout_states, iterations)
-
-        return compile_program(self.programs, f"chunk{iterations}", chunk, states, rollout_states)
-
-    def compile_chunks(self, states: LearnerState, rollout_states: RolloutState, iterations: int):
-        """Compile one program for chunks of 1 to ``iterations`` iterations: (states,
-        rollout_states, count) -> ``run_chunk`` with that ``count`` (an int32 array), metrics
-        [S, iterations, ...] of which the first ``count`` iterations are real. A run whose
-        last chunk is shorter compiles once instead of twice."""
-
-        def chunk(states, rollout_states, count):
-            return self.run_chunk(states, rollout_states, iterations, count)
-
-        count = jnp.asarray(iterations, jnp.int32)
-        name = f"chunks{iterations}"
-        return compile_program(self.programs, name, chunk, states, rollout_states, count)
-
     def compile_update(self, states: LearnerState, trajectories: Transition):
         """Compile ``update_seeds`` for trajectories of the given shapes (host tasks); the input
         states stay valid, as in ``compile_chunk``."""
         return compile_program(self.programs, "update", self.update_seeds, states, trajectories)
-
-    def act_seeds(
-        self, actor_params: Any, observation: Observation, key: jax.Array, deterministic: bool
-    ):
-        """Actions [S, E, N, A] and log-probs [S, E, N] for every seed's environments.
-
-        actor_params: [S, P, ...]; observation: leading [S, E]; key: [S, 2].
-        """
-
-        def one(params, obs, k):
-            return act(self.policy, self.agent_params(params), obs, k, deterministic)
-
-        return jax.vmap(one)(actor_params, observation, key)
-
-    def act_recurrent_seeds(
-        self,
-        actor_params: Any,
-        observation: Observation,
-        actor_hidden: jax.Array,
-        start: jax.Array,
-        key: jax.Array,
-        deterministic: bool,
-        critic_params: Any = None,
-        critic_hidden: jax.Array | None = None,
-    ):
-        """``act_seeds`` for recurrent networks, one step of a host rollout or evaluation:
-        actions [S, E, N, A], log-probs [S, E, N], and the hidden states after the step, the
-        actors' [S, E, N, H] and (given ``critic_params`` [S, C, ...] and ``critic_hidden``
-        [S, E, V, H]) the critics' [S, E, V, H], else None; each state is reset first where
-        ``start`` [S, E] is 1, as in ``rollout.recurrent_rollout``.
-        """
-
-        def one(params, critic, obs, hidden, value_hidden, flags, k):
-            actions, log_prob, hidden = act_recurrent(
-                self.policy_step, self.agent_params(params), obs, hidden, flags, k, deterministic
-            )
-            if critic is not None:
-                value_hidden = self._critic_hidden_step(critic, obs, value_hidden, flags)
-            return actions, log_prob, hidden, value_hidden
-
-        return jax.vmap(one)(
-            actor_params, critic_params, observation, actor_hidden, critic_hidden, start, key
-        )
 
     def init_seeds(self, keys: jax.Array) -> LearnerState:
         """Fresh learner states for every seed key [S, 2].
@@ -686,81 +506,3 @@ class Learner:
         # stacked on the host: an eager jnp.stack would compile one program per leaf shape
         states = [jax.device_get(self.init(key)) for key in keys]
         return jax.device_put(jax.tree.map(lambda *xs: np.stack(xs), *states))
-
-    def init_rollout_seeds(self, keys: jax.Array) -> RolloutState:
-        """The JAX environments of every seed key [S, 2]."""
-        reset = compile_program(self.programs, "init_rollout", jax.vmap(self.init_rollout), keys)
-        return reset(keys)
-
-    def evaluate_seeds(
-        self,
-        states: LearnerState,
-        keys: jax.Array,
-        episodes: int | None = None,
-        deterministic: bool = True,
-        outcomes: bool = False,
-        record: Any = None,
-    ) -> Any:
-        """Team returns [S, episodes] of every seed's policies on a JAX task: the policies'
-        modes (``deterministic``) or sampled actions; ``episodes`` defaults to
-        ``eval_episodes``. With ``outcomes``: an ``Evaluation`` of the returns [S, episodes] and
-        each episode's outcome (fields [S, episodes]; ``eval_outcome_metrics`` summarizes it).
-        With ``record`` (a function of the environment states, as ``evaluate_episodes`` takes):
-        the ``Evaluation`` and the ``Recording`` of every step, both stacked [S, ...]."""
-        episodes = episodes or self.config.eval_episodes
-
-        def one(state, key):
-            result = evaluate_episodes(
-                self.task,
-                self.policy,
-                self.agent_params(state.actor_params),
-                key,
-                episodes,
-                deterministic,
-                apply_step=self.policy_step if self.recurrent else None,
-                hidden_size=self.hidden_size,
-                record=record,
-            )
-            return result if outcomes or record is not None else result.returns
-
-        return map_leading(one, (states, keys))
-
-    def compile_evaluate(
-        self,
-        states: LearnerState,
-        keys: jax.Array,
-        episodes: int | None = None,
-        deterministic: bool = True,
-        outcomes: bool = False,
-    ):
-        """``evaluate_seeds`` compiled for these shapes: (states, keys) -> returns [S, K] (an
-        ``Evaluation`` with ``outcomes``)."""
-        name = f"evaluate-{episodes}-{deterministic}-{outcomes}"
-
-        def evaluate(states, keys):
-            return self.evaluate_seeds(states, keys, episodes, deterministic, outcomes)
-
-        return compile_program(self.programs, name, evaluate, states, keys)
-
-
-def eval_outcome_metrics(evaluation: Evaluation) -> dict[str, jax.Array]:
-    """Per seed [S] from an evaluation's outcomes [S, K] (every episode ends within the task's
-    time limit): ``eval_win_rate``, ``eval_episode_length`` and ``eval_dead_fraction``."""
-    ended = jnp.ones_like(evaluation.returns)
-    metrics = jax.vmap(_outcome_metrics)(evaluation.outcome, ended)
-    return {f"eval_{name}": value for name, value in metrics.items()}
-
-
-def _outcome_metrics(outcome: Any, done: jax.Array) -> dict[str, jax.Array]:
-    """Means over the episodes that ended (``done`` 1, same shape as the outcome's fields) of
-    their win, length and dead fraction; NaN where none ended."""
-
-    def mean(x):
-        value = masked_mean(x.astype(jnp.float32), done)
-        return jnp.where(done.sum() > 0, value, jnp.nan)
-
-    return {
-        "win_rate": mean(outcome.won),
-        "episode_length": mean(outcome.length),
-        "dead_fraction": mean(outcome.dead_fraction),
-    }
