@@ -23,6 +23,7 @@ import resource
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 
 def random_rate(task, n_envs: int, steps: int, workers: int) -> float:
@@ -99,6 +100,7 @@ def main() -> None:
     parser.add_argument("--workers", default="0,2")
     parser.add_argument("--iterations", type=int, default=3)
     parser.add_argument("--set", nargs="*", default=[], help="extra key=value overrides")
+    parser.add_argument("--out", type=Path, help="write the JSON here as well")
     parser.add_argument("--one", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args()
     overrides = dict(item.split("=", 1) for item in args.set)
@@ -118,19 +120,18 @@ def main() -> None:
         else:
             results.append(json.loads(lines[-1]))
         print(json.dumps(results[-1]), file=sys.stderr)
-    print(
-        json.dumps(
-            {
-                "machine": {
-                    "cpus": os.cpu_count(),
-                    "platform": platform.platform(),
-                    "load_average": os.getloadavg(),
-                },
-                "results": results,
-            },
-            indent=2,
-        )
-    )
+    sys.path.insert(0, str(Path(__file__).parent))
+    from provenance import header, publish
+
+    result = {
+        **header("host_throughput"),
+        "platform": platform.platform(),
+        "load_average": os.getloadavg(),
+        "env": args.env,
+        "algo": args.algo,
+        "results": results,
+    }
+    publish(result, args.out, indent=2)
 
 
 if __name__ == "__main__":

@@ -26,10 +26,11 @@ machine's drift moves every number alike:
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import statistics
+import sys
 import time
+from pathlib import Path
 
 
 def _interleaved(fns: dict, repeats: int) -> dict[str, float]:
@@ -55,6 +56,7 @@ def main() -> None:
     parser.add_argument("--hidden", default="128,128")
     parser.add_argument("--discrete", action="store_true")
     parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--out", type=Path, help="write the JSON here as well")
     args = parser.parse_args()
 
     import jax
@@ -155,8 +157,13 @@ def main() -> None:
         "forward": ms["dot_forward"] / loops,
         "weight_gradient": ms["dot_weight_gradient"] / loops,
     }
+    sys.path.insert(0, str(Path(__file__).parent))
+    from provenance import header, publish
+
     result = {
-        "machine": {"platform": platform.platform(), "jax": jax.__version__},
+        **header("trpo_step"),
+        "platform": platform.platform(),
+        "jax": jax.__version__,
         "shapes": {
             "samples": b,
             "obs": args.obs,
@@ -176,7 +183,7 @@ def main() -> None:
         "dots_ms": {name: round(value, 3) for name, value in dots.items()},
         "product_dots_bound_ms": round(3 * dots["forward"] + dots["weight_gradient"], 2),
     }
-    print(json.dumps(result, indent=2))
+    publish(result, args.out, indent=2)
 
 
 if __name__ == "__main__":
