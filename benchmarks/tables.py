@@ -2,10 +2,11 @@
 docs/performance.md: each number in those tables comes from one file, with its command,
 machine and date beside it.
 
-    python benchmarks/tables.py [--results benchmarks/results]
+    python benchmarks/tables.py [--results benchmarks/results] [--write]
 
-prints the section that docs/performance.md holds between its ``<!-- tables -->`` markers; a
-test checks that the two agree.
+prints every generated block of docs/performance.md, each between its
+``<!-- tables: NAME -->`` and ``<!-- end of tables: NAME -->`` markers; ``--write`` puts them
+into the document in place. A test checks that the document holds what this script makes.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import json
 from pathlib import Path
 
 RESULTS = Path(__file__).parent / "results"
+DOCUMENT = Path(__file__).parents[1] / "docs" / "performance.md"
 PHASES = ("rollout", "advantages", "actors", "critics", "update", "iteration")
 
 
@@ -148,52 +150,288 @@ def levers_table(levers: dict, name: str) -> str:
     return "\n".join(lines)
 
 
-def section(results: Path = RESULTS) -> str:
-    """The whole generated section of docs/performance.md."""
+def _cite(data: dict, name: str) -> str:
+    """Where a table's numbers come from: its file, command, machine and date."""
+    machine = data["machine"]
+    if isinstance(machine, dict):  # throughput.py's own description of the machine
+        machine = f"{machine.get('cpus', '?')} cores"
+    return f"`benchmarks/results/{name}`: `{data['command']}`, {machine}, {data['date']}."
+
+
+def drift_table(peer: dict, name: str) -> str:
+    """The same program's runs within one session: the spread of each variant's rate."""
+    lines = ["| variant | runs | env steps/s, slowest | fastest | fastest / slowest |"]
+    lines.append("|---|---|---|---|---|")
+    by_variant: dict[str, list[float]] = {}
+    for run in peer["runs"]:
+        if "error" not in run:
+            by_variant.setdefault(run["variant"], []).append(run["env_steps_per_second"])
+    for variant, rates in by_variant.items():
+        lo, hi = min(rates), max(rates)
+        lines.append(f"| {variant} | {len(rates)} | {lo:,.0f} | {hi:,.0f} | {hi / lo:.2f} |")
+    lines += ["", _cite(peer, name)]
+    return "\n".join(lines)
+
+
+def _returns(values: list | None) -> str:
+    if not values:
+        return "–"
+    return ", ".join(f"{v:.1f}" for v in values)
+
+
+def main_job_table(data: dict, name: str) -> str:
+    """``main_job.py``: each run of ``lvmarl train`` as a user runs it."""
+    lines = [
+        "| run | process (s) | compile (s) | loop env steps/s | process env steps/s "
+        "| peak RSS so far (MB) | first eval return | last eval return |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for index, run in enumerate(data["runs"], 1):
+        if "error" in run:
+            lines.append(f"| {index} | failed: {' '.join(run['error'])} |||||||")
+            continue
+        lines.append(
+            f"| {index} | {run['process_seconds']:.1f} | {run['compile_seconds']:.1f} "
+            f"| {run['loop_env_steps_per_second']:,.0f} "
+            f"| {run['process_env_steps_per_second']:,.0f} | {run['peak_rss_mb_so_far']:,.0f} "
+            f"| {_returns(run['initial_eval_return'])} | {_returns(run['final_eval_return'])} |"
+        )
+    same = "byte-identical" if data["metrics_identical"] else "not identical"
+    keys = " ".join(data["keys"]) or "no keys: the main job"
+    lines += ["", f"`lvmarl train` ({keys}); the runs' metrics.csv files: {same}."]
+    lines.append(_cite(data, name))
+    return "\n".join(lines)
+
+
+def side_by_side_table(data: dict, name: str) -> str:
+    """``throughput.py --side-by-side``: every entry's chunks timed in turns in one process."""
+    lines = [
+        "| algo | setting | seeds | env steps/s (median) | best chunk | compile (s) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for row in data["results"]:
+        if "error" in row:
+            lines.append(f"| {row['algo']} | {row['setting']} | failed |||||")
+            continue
+        lines.append(
+            f"| {row['algo']} | {row['setting']} | {row['seeds']} "
+            f"| {row['env_steps_per_second']:,.0f} | {row['best_env_steps_per_second']:,.0f} "
+            f"| {row['compile_seconds']:.1f} |"
+        )
+    first = data["results"][0]
+    lines += [
+        "",
+        f"Each rate: the median of {first['repeats']} chunks of {first['iterations_timed']} "
+        "iterations, every entry's chunks in turns; env steps of all seeds together.",
+        _cite(data, name),
+    ]
+    return "\n".join(lines)
+
+
+TRPO_ROWS = (
+    ("the whole step, 10 CG iterations", "step_ms"),
+    ("one CG iteration (a Gauss-Newton product and CG's vector work)", "per_cg_iteration_ms"),
+    ("one damped Gauss-Newton product alone", "product_ms"),
+    ("everything outside CG (gradient, linearization, line search, metrics)", "outside_cg_ms"),
+    ("the actor's forward pass", "forward_ms"),
+    ("its forward and backward passes", "forward_backward_ms"),
+    ("the four bare products of the 128×128 layer that one product needs", "product_dots_bound_ms"),
+)
+
+
+def trpo_table(data: dict, name: str) -> str:
+    """``trpo_step.py``: one agent's TRPO step and its parts, ms and in forward passes."""
+    forward = data["forward_ms"]
+    lines = ["| part | ms | forward passes |", "|---|---|---|"]
+    for label, key in TRPO_ROWS:
+        lines.append(f"| {label} | {data[key]:.2f} | {data[key] / forward:.1f} |")
+    dots = data["dots_ms"]
+    shapes = data["shapes"]
+    lines += [
+        "",
+        f"Bare products: [B, H]·[H, H] (the forward layout) {dots['forward']:.2f} ms, "
+        f"[B, H]ᵀ·[B, H] (a weight gradient) {dots['weight_gradient']:.2f} ms; "
+        f"{shapes['samples']:,} samples, observation {shapes['obs']}, "
+        f"hidden {'×'.join(map(str, shapes['hidden']))}.",
+        _cite(data, name),
+    ]
+    return "\n".join(lines)
+
+
+def _seconds(value: float | None) -> str:
+    return "–" if value is None else f"{value:.3f}"
+
+
+def scaling_table(files: list[tuple[str, dict]]) -> str:
+    """``scaling.py``: each task's iteration split into its parts, its compile and its second
+    start, seconds; one row per task of every file given."""
+    lines = [
+        "| task | setting | N | obs | rollout | values, GAE | actors | critic "
+        "| actor per agent (bound) | compile | second start |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    sources = []
+    for name, data in files:
+        for row in data["results"]:
+            if "error" in row:
+                lines.append(f"| {row['task']} | failed: {' '.join(row['error'])} ||||||||||")
+                continue
+            bound = row.get("roofline_actor_per_agent_s")
+            per_agent = _seconds(row["actor_per_agent_s"])
+            if bound and not row["recurrent"]:
+                per_agent += f" ({bound:.3f})"
+            setting = row["setting"].replace("mpe_paper", "MPE setting")
+            if row["recurrent"]:
+                setting += ", GRU"
+            second = row.get("second_start_seconds")
+            lines.append(
+                f"| {row['task']} | {setting} | {row['agents']} | {row['obs_dim']} "
+                f"| {_seconds(row['rollout_s'])} | {_seconds(row['values_gae_s'])} "
+                f"| {_seconds(row['actors_s'])} | {_seconds(row['critic_s'])} | {per_agent} "
+                f"| {row['compile_seconds']:.1f} | {'–' if second is None else f'{second:.2f}'} |"
+            )
+        slope = data["summary"]["actor_ms_per_agent_slope"]
+        fitted = "" if slope is None else f" Actors' time against N, fitted slope: {slope} ms."
+        sources.append(_cite(data, name) + fitted)
+    lines += [""] + sources
+    return "\n".join(lines)
+
+
+def host_table(data: dict, name: str) -> str:
+    """``host_throughput.py``: a host task's stepping rate alone and in training, by workers."""
+    lines = [
+        "| env_workers | random actions, env steps/s | training, env steps/s "
+        "| update (s) | stepping (s) | policy calls (s) | compile (s) | peak RSS (MB) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for row in data["results"]:
+        if "error" in row:
+            lines.append(f"| {row['workers']} | failed |||||||")
+            continue
+        split = row["seconds_per_iteration"]
+        lines.append(
+            f"| {row['workers']} | {row['random_steps_per_second']:,.0f} "
+            f"| {row['train_steps_per_second']:,.0f} | {split['update']:.2f} "
+            f"| {split['env_step']:.2f} | {split['policy']:.2f} "
+            f"| {row['compile_seconds']:.1f} | {row['peak_rss_mb']:,.0f} |"
+        )
+    first = next(r for r in data["results"] if "error" not in r)
+    lines += [
+        "",
+        f"`{data['env']}`, {data['algo']} at its preset: {first['n_envs']} envs × "
+        f"{first['rollout_len']} steps, {first['ppo_epochs']} epochs, "
+        f"{'×'.join(map(str, first['hidden']))}; seconds per iteration.",
+        _cite(data, name),
+    ]
+    return "\n".join(lines)
+
+
+def sections(results: Path = RESULTS) -> dict[str, str]:
+    """Every generated block of docs/performance.md, by name. A block whose JSON is not
+    committed is left out (and the document's check then names it)."""
 
     def load(name: str) -> dict:
         return json.loads((results / name).read_text())
 
-    peer_before, peer_after = load("peer-before.json"), load("peer.json")
-    parts = [
-        "### lvmarl against JaxMARL's IPPO (MPE simple_spread, discrete, its settings)",
-        "",
-        peer_table(peer_before, peer_after, ("peer-before.json", "peer.json")),
-        "",
-        "### Where one iteration's time goes (ms per iteration of 2,048 env steps)",
-        "",
-        phases_table(
-            load("phases-before.json"),
-            load("phases.json"),
-            peer_after,
-            ("phases-before.json", "phases.json", "peer.json"),
-        ),
+    def have(*names: str) -> bool:
+        return all((results / name).exists() for name in names)
+
+    blocks: dict[str, str] = {}
+    if have("peer.json"):
+        blocks["drift"] = drift_table(load("peer.json"), "peer.json")
+    if have("main_job.json"):
+        blocks["main-job"] = main_job_table(load("main_job.json"), "main_job.json")
+    if have("throughput.json"):
+        blocks["throughput"] = side_by_side_table(load("throughput.json"), "throughput.json")
+    if have("seeds.json"):
+        blocks["seeds"] = side_by_side_table(load("seeds.json"), "seeds.json")
+    if have("trpo_step.json"):
+        blocks["trpo-step"] = trpo_table(load("trpo_step.json"), "trpo_step.json")
+    scaling = [
+        (name, load(name))
+        for name in (
+            "scaling.json",
+            "scaling-majority.json",
+            "scaling-smax.json",
+            "scaling-mamujoco.json",
+        )
+        if have(name)
     ]
-    if (results / "sequential.json").exists():
-        parts += [
-            "",
-            "### HAPPO and clip-HAPPO at the paper's MPE setting",
-            "",
-            throughput_table(
-                load("sequential-before.json"),
-                load("sequential.json"),
-                ("sequential-before.json", "sequential.json"),
-            ),
-        ]
-    if (results / "levers.json").exists():
-        parts += [
-            "",
-            "### Levers, each an A/B pair in one process (ippo at the settings above)",
-            "",
-            levers_table(load("levers.json"), "levers.json"),
-        ]
-    return "\n".join(parts) + "\n"
+    if scaling:
+        blocks["scaling"] = scaling_table(scaling)
+    if have("host_throughput.json"):
+        blocks["host"] = host_table(load("host_throughput.json"), "host_throughput.json")
+    if have("peer-before.json", "peer.json", "phases-before.json", "phases.json"):
+        peer_after = load("peer.json")
+        blocks["peer"] = "\n".join(
+            [
+                "### lvmarl against JaxMARL's IPPO (MPE simple_spread, discrete, its settings)",
+                "",
+                peer_table(load("peer-before.json"), peer_after, ("peer-before.json", "peer.json")),
+                "",
+                "### Where one iteration's time goes (ms per iteration of 2,048 env steps)",
+                "",
+                phases_table(
+                    load("phases-before.json"),
+                    load("phases.json"),
+                    peer_after,
+                    ("phases-before.json", "phases.json", "peer.json"),
+                ),
+            ]
+        )
+    if have("sequential-before.json", "sequential.json"):
+        blocks["sequential"] = throughput_table(
+            load("sequential-before.json"),
+            load("sequential.json"),
+            ("sequential-before.json", "sequential.json"),
+        )
+    if have("levers.json"):
+        blocks["levers"] = levers_table(load("levers.json"), "levers.json")
+    return blocks
+
+
+def start_marker(name: str) -> str:
+    return f"<!-- tables: {name} (python benchmarks/tables.py --write) -->"
+
+
+def end_marker(name: str) -> str:
+    return f"<!-- end of tables: {name} -->"
+
+
+def document_blocks(text: str) -> dict[str, str]:
+    """The generated blocks a document holds, by name (what lies between their markers)."""
+    blocks = {}
+    for part in text.split("<!-- tables: ")[1:]:
+        name = part.split(" ", 1)[0]
+        body = part.split("-->", 1)[1].split(end_marker(name), 1)[0]
+        blocks[name] = body.strip("\n")
+    return blocks
+
+
+def write(document: Path, blocks: dict[str, str]) -> None:
+    """Put each block into ``document`` between its markers (which must be there already)."""
+    text = document.read_text()
+    for name, body in blocks.items():
+        start, end = start_marker(name), end_marker(name)
+        if text.count(start) != 1 or text.count(end) != 1:
+            raise SystemExit(f"{document}: no single pair of markers for the block {name!r}")
+        before, rest = text.split(start, 1)
+        after = rest.split(end, 1)[1]
+        text = f"{before}{start}\n{body}\n{end}{after}"
+    document.write_text(text)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--results", type=Path, default=RESULTS)
-    print(section(parser.parse_args().results), end="")
+    parser.add_argument("--write", action="store_true", help=f"into {DOCUMENT.name}")
+    args = parser.parse_args()
+    blocks = sections(args.results)
+    if args.write:
+        write(DOCUMENT, blocks)
+        return
+    for name, body in blocks.items():
+        print(f"{start_marker(name)}\n{body}\n{end_marker(name)}\n")
 
 
 if __name__ == "__main__":
