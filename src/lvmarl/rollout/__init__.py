@@ -1,2 +1,3 @@
-"""Rollouts: the JAX rollout compiled with the update, and the host rollout with its vector
-of environments."""
+"""Acting in environments: the learner's policies acting (``acting``), the JAX rollout and
+evaluation compiled with the update, and the host rollout and evaluation with their vector of
+environments."""

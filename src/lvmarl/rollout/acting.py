@@ -14,9 +14,15 @@ import jax
 import jax.numpy as jnp
 
 from lvmarl.envs.base import Observation
-from lvmarl.rollout.jax_rollout import Transition, act, act_recurrent, recurrent_rollout, rollout
+from lvmarl.rollout.jax_rollout import (
+    RolloutState,
+    Transition,
+    act,
+    act_recurrent,
+    recurrent_rollout,
+    rollout,
+)
 from lvmarl.runs.program_store import compile_program
-from lvmarl.training.state import LearnerState, RolloutState
 
 
 def _environment_keys(key: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -33,12 +39,15 @@ def rollout_key(key: jax.Array) -> jax.Array:
 
 
 class Acting:
-    """The policies of ``learner`` (a ``training.learner.Learner``) acting on its task.
+    """The policies of ``learner`` (a ``training.learner.Learner``) acting on its task. A
+    ``state`` below is the learner's (``training.state.LearnerState``): its ``actor_params``
+    act, and a recurrent rollout's critics advance with its ``critic_params``.
 
     - ``init_rollout(key)`` / ``init_rollout_seeds(keys)``: a JAX task's freshly reset
       environments (and fresh memory) of one seed / of every seed;
     - ``rollout(state, rollout_state)``: ``rollout_len`` steps of a JAX task's environments;
-    - ``act_seeds(...)``: one step's actions of every seed's environments (host tasks);
+    - ``act_seeds(...)``: one step's actions of every seed's environments (host tasks), with
+      the memory carried from step to step;
     - ``fresh_memory(lead)``: what a recurrent rollout carries, where every episode starts.
     """
 
@@ -55,8 +64,8 @@ class Acting:
             if self.recurrent
             else {}
         )
-        self.rollout = self._recurrent_rollout if self.recurrent else self._mlp_rollout
-        self.act_seeds = self._act_recurrent_seeds if self.recurrent else self._act_mlp_seeds
+        self._rollout = self._recurrent_rollout if self.recurrent else self._mlp_rollout
+        self._act = self._act_recurrent if self.recurrent else self._act_mlp
 
     def fresh_memory(self, lead: tuple[int, ...]) -> dict[str, jax.Array]:
         """The memory of environments of leading shape ``lead`` ([E], or [S, E] on a host task)
@@ -89,11 +98,14 @@ class Acting:
         reset = compile_program(programs, "init_rollout", jax.vmap(self.init_rollout), keys)
         return reset(keys)
 
-    def _mlp_rollout(
-        self, state: LearnerState, rollout_state: RolloutState
-    ) -> tuple[RolloutState, Transition]:
-        """``rollout_len`` steps of a JAX task's ``E`` environments under the current policies;
-        transitions [T, E, ...]."""
+    def rollout(self, state: Any, rollout_state: RolloutState) -> tuple[RolloutState, Transition]:
+        """``rollout_len`` steps of a JAX task's ``E`` environments under the policies of
+        ``state``: the rollout state after them, and the transitions [T, E, ...]. Recurrent
+        networks carry their memory through the steps and store it in each transition as it
+        was before the step."""
+        return self._rollout(state, rollout_state)
+
+    def _mlp_rollout(self, state, rollout_state):
         key, key_rollout = jax.random.split(rollout_state.key)
         env_state, observation, transitions = rollout(
             self.task,
@@ -106,11 +118,7 @@ class Acting:
         )
         return RolloutState(env_state=env_state, observation=observation, key=key), transitions
 
-    def _recurrent_rollout(
-        self, state: LearnerState, rollout_state: RolloutState
-    ) -> tuple[RolloutState, Transition]:
-        """``_mlp_rollout`` for recurrent networks: the memory is carried through the steps and
-        stored in each transition as it was before the step."""
+    def _recurrent_rollout(self, state, rollout_state):
         learner = self.learner
         key, key_rollout = jax.random.split(rollout_state.key)
 
@@ -130,7 +138,7 @@ class Acting:
 
     # -- host tasks -------------------------------------------------------------------------
 
-    def _act_mlp_seeds(
+    def act_seeds(
         self,
         actor_params: Any,
         observation: Observation,
@@ -143,9 +151,17 @@ class Acting:
         seed's environments.
 
         actor_params: [S, P, ...]; observation: leading [S, E]; key: [S, 2]; memory: what
-        ``fresh_memory`` made, carried from step to step (nothing for MLP networks).
+        ``fresh_memory`` made, carried from step to step. Recurrent networks: the memory holds
+        the actors' hidden states ``actor_hidden`` [S, E, N, H] and the flags ``start``
+        [S, E], and, given ``critic_params`` [S, C, ...], the critics' ``critic_hidden``
+        [S, E, V, H]; each state is reset first where ``start`` is 1, as in
+        ``jax_rollout.recurrent_rollout``, and the memory returned holds the states after the
+        step (``start`` unchanged: the caller sets it from the step's ends). MLP networks carry
+        nothing.
         """
+        return self._act(actor_params, observation, memory, key, deterministic, critic_params)
 
+    def _act_mlp(self, actor_params, observation, memory, key, deterministic, critic_params):
         learner = self.learner
 
         def one(params, obs, k):
@@ -154,21 +170,7 @@ class Acting:
         actions, log_prob = jax.vmap(one)(actor_params, observation, key)
         return actions, log_prob, memory
 
-    def _act_recurrent_seeds(
-        self,
-        actor_params: Any,
-        observation: Observation,
-        memory: dict[str, jax.Array],
-        key: jax.Array,
-        deterministic: bool,
-        critic_params: Any = None,
-    ) -> tuple[jax.Array, jax.Array, dict[str, jax.Array]]:
-        """``_act_mlp_seeds`` for recurrent networks. The memory holds the actors' hidden states
-        ``actor_hidden`` [S, E, N, H] and the flags ``start`` [S, E], and, given
-        ``critic_params`` [S, C, ...], the critics' ``critic_hidden`` [S, E, V, H]; each state
-        is reset first where ``start`` is 1, as in ``jax_rollout.recurrent_rollout``, and the
-        memory returned holds the states after the step (``start`` unchanged: the caller sets
-        it from the step's ends)."""
+    def _act_recurrent(self, actor_params, observation, memory, key, deterministic, critic_params):
         learner = self.learner
 
         def one(params, critic, obs, hidden, value_hidden, flags, k):

@@ -11,12 +11,12 @@ import jax.numpy as jnp
 from lvmarl.algorithms.batching import map_leading
 from lvmarl.rollout.jax_rollout import Evaluation, evaluate_episodes, outcome_means
 from lvmarl.runs.program_store import compile_program
-from lvmarl.training.state import LearnerState
 
 
 class JaxEvaluator:
-    """Evaluation episodes of the policies of ``learner`` (a ``training.learner.Learner``);
-    recurrent policies step with their hidden states (chosen once, here)."""
+    """Evaluation episodes of the policies of ``learner`` (a ``training.learner.Learner``),
+    from the learner states of every seed (``training.state.LearnerState`` [S, ...]: their
+    ``actor_params``); recurrent policies step with their hidden states (chosen once, here)."""
 
     def __init__(self, learner: Any):
         self.learner = learner
@@ -24,7 +24,7 @@ class JaxEvaluator:
 
     def evaluate_seeds(
         self,
-        states: LearnerState,
+        states: Any,
         keys: jax.Array,
         episodes: int | None = None,
         deterministic: bool = True,
@@ -56,14 +56,7 @@ class JaxEvaluator:
 
         return map_leading(one, (states, keys))
 
-    def compile_evaluate(
-        self,
-        states: LearnerState,
-        keys: jax.Array,
-        episodes: int | None = None,
-        deterministic: bool = True,
-        outcomes: bool = False,
-    ):
+    def compile_evaluate(self, states, keys, episodes=None, deterministic=True, outcomes=False):
         """``evaluate_seeds`` compiled for these shapes: (states, keys) -> returns [S, K] (an
         ``Evaluation`` with ``outcomes``)."""
         name = f"evaluate-{episodes}-{deterministic}-{outcomes}"

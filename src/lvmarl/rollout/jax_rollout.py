@@ -6,6 +6,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+from flax import struct
 
 from lvmarl.algorithms.types import masked_mean
 from lvmarl.envs.base import Observation, Outcome, StepResult, Task, no_outcome
@@ -31,6 +32,25 @@ class Transition(NamedTuple):
     final_observation: Observation
     episode_return: jax.Array
     outcome: Outcome
+    actor_hidden: Any = None
+    critic_hidden: Any = None
+    start: Any = None
+
+
+@struct.dataclass
+class RolloutState:
+    """A compiled rollout's position: env_state / observation with leading axis E (parallel
+    environments); key: the randomness of actions and environment steps.
+
+    Recurrent networks only (None otherwise, so an MLP run's state is unchanged): the hidden
+    states before the next step, actor_hidden [E, N, H] and critic_hidden [E, V, H] (V value
+    channels), and start [E], 1 where the next observation starts an episode. They follow the
+    episodes, so they live here, and a checkpoint of this state resumes them exactly.
+    """
+
+    env_state: Any
+    observation: Observation
+    key: jax.Array
     actor_hidden: Any = None
     critic_hidden: Any = None
     start: Any = None

@@ -9,9 +9,10 @@ from jax.extend.core import jaxpr_as_fun
 
 from lvmarl.algorithms.batching import map_leading
 from lvmarl.rollout.acting import Acting
+from lvmarl.rollout.jax_rollout import RolloutState
 from lvmarl.runs.program_store import compile_program
 from lvmarl.training.learner import Learner
-from lvmarl.training.state import LearnerState, RolloutState
+from lvmarl.training.state import LearnerState
 
 
 class TrainingProgram:

@@ -1,8 +1,9 @@
-"""Training state of one seed, in two pytrees (stacked over seeds by ``vmap``).
+"""The learner's state of one seed (stacked over seeds [S, ...] when several train).
 
-``LearnerState`` is everything the update changes; ``RolloutState`` is where a compiled (JAX)
-rollout stands. They are kept apart so that the same update serves environments stepped inside
-the compiled program and environments stepped from Python, whose state never enters JAX.
+``LearnerState`` is everything the update changes. Where a compiled (JAX) rollout stands is
+apart, in ``rollout.jax_rollout.RolloutState``, so that the same update serves environments
+stepped inside the compiled program and environments stepped from Python, whose state never
+enters JAX.
 """
 
 from __future__ import annotations
@@ -13,7 +14,6 @@ import jax
 from flax import struct
 
 from lvmarl.algorithms.value_norm import ValueNormState
-from lvmarl.envs.base import Observation
 
 
 @struct.dataclass
@@ -34,22 +34,3 @@ class LearnerState:
     key: jax.Array
     iteration: jax.Array
     env_steps: jax.Array
-
-
-@struct.dataclass
-class RolloutState:
-    """A compiled rollout's position: env_state / observation with leading axis E (parallel
-    environments); key: the randomness of actions and environment steps.
-
-    Recurrent networks only (None otherwise, so an MLP run's state is unchanged): the hidden
-    states before the next step, actor_hidden [E, N, H] and critic_hidden [E, V, H] (V value
-    channels), and start [E], 1 where the next observation starts an episode. They follow the
-    episodes, so they live here, and a checkpoint of this state resumes them exactly.
-    """
-
-    env_state: Any
-    observation: Observation
-    key: jax.Array
-    actor_hidden: Any = None
-    critic_hidden: Any = None
-    start: Any = None

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import yaml
 
@@ -19,8 +19,6 @@ from lvmarl.config.engine import ConfigError
 
 if TYPE_CHECKING:
     import optuna
-
-    from lvmarl.tune.plan import TunePlan
 
 # The study folder's files: the SQLite storage (unless storage= names another) and the
 # ``tune.yaml`` that claims the folder and continues the study.
@@ -34,6 +32,20 @@ VERSION = 1
 # Seconds an SQLite connection waits for another process's write (trials report from their
 # own processes while the study asks and tells).
 SQLITE_TIMEOUT = 120
+
+
+class StudyPlan(Protocol):
+    """What this module reads of a checked study (``plan.TunePlan``, which imports this
+    module, so the dependency runs one way)."""
+
+    out: Path
+    storage: str  # the Optuna RDB URL
+    study: str  # the study's name
+    identity: dict[str, Any]  # what makes two studies the same
+    options: Any  # the study's ``TuneConfig``
+    entries: list[Any]  # the search space's entries
+
+    def pruning(self) -> dict[str, Any]: ...
 
 
 def quiet_optuna() -> None:
@@ -99,7 +111,7 @@ def _difference(theirs: dict[str, Any], ours: dict[str, Any]) -> str:
     return "another format"
 
 
-def check_identity(plan: TunePlan, theirs: dict[str, Any] | None) -> None:
+def check_identity(plan: StudyPlan, theirs: dict[str, Any] | None) -> None:
     """Refuse a storage whose study of this name is another study."""
     if theirs is None:
         return
@@ -111,7 +123,7 @@ def check_identity(plan: TunePlan, theirs: dict[str, Any] | None) -> None:
         )
 
 
-def check_folder(plan: TunePlan) -> None:
+def check_folder(plan: StudyPlan) -> None:
     """Refuse an ``out`` that is a file, a non-empty folder that is no study folder, or the
     folder of another storage or study name."""
     out = plan.out
@@ -138,7 +150,7 @@ def check_folder(plan: TunePlan) -> None:
         )
 
 
-def check_storage(plan: TunePlan) -> None:
+def check_storage(plan: StudyPlan) -> None:
     """Refuse a storage that holds another study under this name (nothing is created: a new
     SQLite file is not opened)."""
     if not _exists(plan.storage):
@@ -151,7 +163,7 @@ def check_storage(plan: TunePlan) -> None:
         storage.engine.dispose()
 
 
-def make_sampler(plan: TunePlan) -> optuna.samplers.BaseSampler:
+def make_sampler(plan: StudyPlan) -> optuna.samplers.BaseSampler:
     import optuna
 
     options = plan.options
@@ -185,7 +197,7 @@ def make_pruner(settings: dict[str, Any], warmup_steps: int) -> optuna.pruners.B
     return optuna.pruners.NopPruner()
 
 
-def open_study(plan: TunePlan) -> tuple[optuna.Study, Any]:
+def open_study(plan: StudyPlan) -> tuple[optuna.Study, Any]:
     """The study (created when new, checked again otherwise) and its storage; the pruner's
     settings are the plan's from now on."""
     import optuna
