@@ -15,6 +15,10 @@ measured as an A/B pair in one process, in turns, written as JSON.
   (``xla_cpu_parallel_codegen_split_count=1``, lvmarl's option) against 32, wall-clock and
   processor seconds.
 - ``compile_llvm_level``: the same at LLVM level 1 against XLA's default (3).
+- ``noise_draws``: the compile of one rollout's action-noise draws (``step_randomness`` with
+  ``agent_noise``), every draw of one dimension under one vmap over the steps' and agents'
+  keys (lvmarl's, ``distributions.flat_draw``) against a vmap over the steps and one over
+  the agents, each agent's draw of its [E, A] shape; seconds, in turns in this process.
 
 Each pair reports medians of ``--repeats`` timed calls and whether the two compute
 bit-identical outputs. Compiles are timed in fresh subprocesses, in turns.
@@ -187,6 +191,47 @@ def eigen_threads(repeats: int) -> dict:
     return _pair(calls, digests, repeats)
 
 
+def noise_draws(compiles: int) -> dict:
+    import jax
+
+    from lvmarl.rollout.acting import Acting
+    from lvmarl.rollout.jax_rollout import agent_noise, step_randomness
+
+    learner = _learner()
+    key = jax.random.PRNGKey(0)
+    params = learner.agent_params(learner.init(key).actor_params)
+    observation = Acting(learner).init_rollout(key).observation
+    steps, envs = learner.config.rollout_len, learner.config.n_envs
+    agents, actions = learner.num_agents, learner.task.action_dim
+
+    def flat(key):
+        draw = lambda keys: agent_noise(learner.policy, params, observation, keys)  # noqa: E731
+        return step_randomness(key, steps, draw, envs)
+
+    def shaped(key):
+        def per_step(step_key):
+            key_act, key_env = jax.random.split(step_key)
+            agent_keys = jax.random.split(key_act, agents)
+            noise = jax.vmap(lambda k: jax.random.gumbel(k, (envs, actions)))(agent_keys)
+            return noise, jax.random.split(key_env, envs)
+
+        return jax.vmap(per_step)(jax.random.split(key, steps))
+
+    draws = {"flat draws": flat, "draws of their shape": shaped}
+    seconds: dict[str, list[float]] = {name: [] for name in draws}
+    for _ in range(compiles):
+        for name, draw in draws.items():
+            lowered = jax.jit(draw).lower(key)
+            start = time.perf_counter()
+            lowered.compile()
+            seconds[name].append(time.perf_counter() - start)
+    digests = {name: _digest(jax.jit(draw)(key)) for name, draw in draws.items()}
+    return {
+        "median_seconds": {name: round(statistics.median(s), 3) for name, s in seconds.items()},
+        "bit_identical": len(set(digests.values())) == 1,
+    }
+
+
 def _pair(calls: dict, digests: dict, repeats: int) -> dict:
     timed = _in_turns(calls, repeats)
     return {
@@ -271,6 +316,7 @@ def main() -> None:
         "compile_llvm_level": compile_pair(
             {"level 1": {level: 1, split: 1}, "level 3": {level: 3, split: 1}}, args.compiles
         ),
+        "noise_draws": noise_draws(max(args.compiles, 5)),
     }
     publish(result, args.out)
 

@@ -144,6 +144,13 @@ def levers_table(levers: dict, name: str) -> str:
             f"| {b}: {sb:.1f} s ({cpu[b]:.1f} s of processor) "
             f"| {'yes' if pair['bit_identical'] else 'no'} |"
         )
+    if "noise_draws" in levers:
+        pair = levers["noise_draws"]
+        (a, sa), (b, sb) = pair["median_seconds"].items()
+        lines.append(
+            f"| the compile of a rollout's action-noise draws | {a}: {sa:.2f} s | {b}: {sb:.2f} s "
+            f"| {'yes' if pair['bit_identical'] else 'no'} |"
+        )
     steps = "; ".join(f"{k}: {v['us_per_step']:.0f} µs" for k, v in levers["actor_step"].items())
     lines += ["", f"One actor step (forward, backward, Adam, diagnostics): {steps}.", ""]
     lines.append(f"{_source(levers, name)}")

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from lvmarl.networks.distributions import UNAVAILABLE_LOGIT, Categorical, Gaussian
+from lvmarl.networks.distributions import UNAVAILABLE_LOGIT, Categorical, Gaussian, flat_draw
 from lvmarl.networks.mlp import Actor
 
 LOG_2PI = np.log(2.0 * np.pi)
@@ -283,3 +283,13 @@ def test_categorical_sample_is_jax_random_categorical():
         key = jax.random.PRNGKey(seed)
         expected = jax.random.categorical(key, dist.log_probs)[..., None].astype(jnp.float32)
         np.testing.assert_array_equal(dist.sample(key), expected)
+
+
+def test_flat_draws_are_the_draws_of_the_shape():
+    """``flat_draw``: one draw of prod(shape) numbers reshaped is the draw of the shape itself,
+    bit for bit (what lets the distributions draw flat, for a shorter compile)."""
+    key = jax.random.PRNGKey(11)
+    for draw in (jax.random.normal, jax.random.gumbel):
+        for shape in ((7,), (4, 5), (3, 2, 6), (2, 3, 4, 5)):
+            flat = flat_draw(draw, key, shape, jnp.float32)
+            np.testing.assert_array_equal(flat, draw(key, shape, jnp.float32))

@@ -14,6 +14,7 @@ draws them too. That lets a rollout draw every step's noise before its loop
 from __future__ import annotations
 
 import math
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -26,6 +27,18 @@ UNAVAILABLE_LOGIT = -1e10
 # a Python float (weakly typed, so float32 in float32 arithmetic, the same value as
 # jnp.log's): no JAX operation, and so no compilation, at import time
 _LOG_2PI = math.log(2.0 * math.pi)
+
+
+def flat_draw(draw, key: jax.Array, shape: tuple[int, ...], dtype) -> jax.Array:
+    """``draw(key, shape, dtype)`` (``jax.random.normal``, ``gumbel``) made as one draw of
+    ``prod(shape)`` numbers, reshaped to ``shape``. A draw's numbers follow the flattened index
+    of its shape, so they are the same numbers; XLA's CPU backend compiles the draw of one
+    dimension several times faster than a draw of several (it computes the counters from an
+    index of every dimension), and a rollout draws the noise of all its steps at once. Where
+    the draw is made in the program that samples with it, XLA fuses the two, and the flat
+    draw's kernel can round the sample differently in its last bit: ``noise`` draws flat only
+    when asked (``flat``)."""
+    return draw(key, (math.prod(shape),), dtype).reshape(shape)
 
 
 class Gaussian(NamedTuple):
@@ -60,9 +73,11 @@ class Gaussian(NamedTuple):
         per_dim = 0.5 * (var_ratio + mean_term - 1.0 - jnp.log(var_ratio))
         return (per_dim * self.dim_mask).sum(-1)
 
-    def noise(self, key: jax.Array) -> jax.Array:
-        """Standard normal draws [..., D], one per dimension."""
-        return jax.random.normal(key, self.mean.shape, self.mean.dtype)
+    def noise(self, key: jax.Array, flat: bool = False) -> jax.Array:
+        """Standard normal draws [..., D], one per dimension (``flat``: drawn by
+        ``flat_draw``, the same numbers)."""
+        draw = partial(flat_draw, jax.random.normal) if flat else jax.random.normal
+        return draw(key, self.mean.shape, self.mean.dtype)
 
     def sample_with(self, noise: jax.Array) -> jax.Array:
         """The sample [..., D] made of ``noise``; padded dimensions are zero."""
@@ -108,10 +123,12 @@ class Categorical(NamedTuple):
         approximation used in TRPO."""
         return (self.probs() * (self.log_probs - other.log_probs)).sum(-1)
 
-    def noise(self, key: jax.Array) -> jax.Array:
+    def noise(self, key: jax.Array, flat: bool = False) -> jax.Array:
         """Gumbel draws [..., A], one per action: the sample is the action whose log-probability
-        plus draw is largest, as ``jax.random.categorical`` samples."""
-        return jax.random.gumbel(key, self.log_probs.shape, self.log_probs.dtype)
+        plus draw is largest, as ``jax.random.categorical`` samples (``flat``: drawn by
+        ``flat_draw``, the same numbers)."""
+        draw = partial(flat_draw, jax.random.gumbel) if flat else jax.random.gumbel
+        return draw(key, self.log_probs.shape, self.log_probs.dtype)
 
     def sample_with(self, noise: jax.Array) -> jax.Array:
         """The sample made of ``noise``: action indices [..., 1] as float32, so that actions of

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from functools import partial
 from typing import Any, NamedTuple
 
 import jax
@@ -99,16 +100,26 @@ def outcome_means(outcome: Outcome, done: jax.Array) -> dict[str, jax.Array]:
 def agent_noise(
     apply: Any, agent_params: Any, observation: Observation, key: jax.Array
 ) -> jax.Array:
-    """The random draws of every agent's action sample, [N, E, A]: agent n's from the n-th of
-    ``N`` keys split from ``key``. Only the shapes of the parameters and the observation are
-    read (the distribution's ``noise``), so a rollout draws every step's noise before its loop.
+    """The random draws of every agent's action sample, [N, E, A] for one key [2], or
+    [..., N, E, A] for keys [..., 2]: agent n's from the n-th of ``N`` keys split from its
+    key. Only the shapes of the parameters and the observation are read (the distribution's
+    ``noise``), so a rollout draws every step's noise before its loop (keys [T, 2]).
+
+    The draws of several keys are made by one vmap over the keys laid out flat, each draw of
+    one dimension: the same numbers as a vmap over each leading axis, which XLA's CPU backend
+    compiles faster (``distributions.flat_draw``). One key's draws are made as before, of
+    their shape: a step that samples with them fuses the two, and keeps its last bits so.
 
     apply: (params, obs [E, D], mask [E, A]) -> distribution over [E].
     """
     first = jax.tree.map(lambda x: x[0], agent_params)
     abstract = jax.eval_shape(apply, first, observation.obs[:, 0], observation.action_mask[:, 0])
-    keys = jax.random.split(key, observation.obs.shape[1])
-    return jax.vmap(abstract.noise)(keys)
+    agents, lead = observation.obs.shape[1], key.shape[:-1]
+    if not lead:
+        return jax.vmap(abstract.noise)(jax.random.split(key, agents))
+    keys = jax.vmap(lambda k: jax.random.split(k, agents))(key.reshape(-1, key.shape[-1]))
+    noise = jax.vmap(partial(abstract.noise, flat=True))(keys.reshape(-1, key.shape[-1]))
+    return noise.reshape(lead + (agents,) + noise.shape[1:])
 
 
 def _action(dist: Any, noise: jax.Array | None) -> jax.Array:
@@ -195,15 +206,16 @@ def step_randomness(
     step (step t's key is the t-th of ``length`` split from ``key``, split again into the
     actions' key and the environments').
 
-    draw_action_noise: key -> [N, E, A] (``agent_noise``). On CPU one draw of all the steps'
-    numbers costs much less than a small draw in every step.
+    draw_action_noise: keys [T, 2] -> [T, N, E, A] (``agent_noise``). On CPU one draw of all
+    the steps' numbers costs much less than a small draw in every step.
     """
 
     def per_step(step_key):
         key_act, key_env = jax.random.split(step_key)
-        return draw_action_noise(key_act), jax.random.split(key_env, num_envs)
+        return key_act, jax.random.split(key_env, num_envs)
 
-    return jax.vmap(per_step)(jax.random.split(key, length))
+    act_keys, env_keys = jax.vmap(per_step)(jax.random.split(key, length))
+    return draw_action_noise(act_keys), env_keys
 
 
 def _transition(observation: Observation, actions, log_prob, result) -> Transition:
