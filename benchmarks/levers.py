@@ -18,7 +18,8 @@ measured as an A/B pair in one process, in turns, written as JSON.
 - ``noise_draws``: the compile of one rollout's action-noise draws (``step_randomness`` with
   ``agent_noise``), every draw of one dimension under one vmap over the steps' and agents'
   keys (lvmarl's, ``distributions.flat_draw``) against a vmap over the steps and one over
-  the agents, each agent's draw of its [E, A] shape; seconds, in turns in this process.
+  the agents, each agent's draw of its [E, A] shape; seconds, each compile in a fresh
+  process, in turns.
 
 Each pair reports medians of ``--repeats`` timed calls and whether the two compute
 bit-identical outputs. Compiles are timed in fresh subprocesses, in turns.
@@ -191,7 +192,9 @@ def eigen_threads(repeats: int) -> dict:
     return _pair(calls, digests, repeats)
 
 
-def noise_draws(compiles: int) -> dict:
+def noise_draws_once(form: str) -> dict:
+    """In this process: compile one rollout's action-noise draws in ``form`` ("flat draws" or
+    "draws of their shape"); seconds and the digest of the draws."""
     import jax
 
     from lvmarl.rollout.acting import Acting
@@ -217,18 +220,27 @@ def noise_draws(compiles: int) -> dict:
 
         return jax.vmap(per_step)(jax.random.split(key, steps))
 
-    draws = {"flat draws": flat, "draws of their shape": shaped}
-    seconds: dict[str, list[float]] = {name: [] for name in draws}
+    draw = {"flat draws": flat, "draws of their shape": shaped}[form]
+    lowered = jax.jit(draw).lower(key)
+    start = time.perf_counter()
+    compiled = lowered.compile()
+    return {"seconds": round(time.perf_counter() - start, 3), "digest": _digest(compiled(key))}
+
+
+def noise_draws(compiles: int) -> dict:
+    """The two forms of ``noise_draws_once``, each compiled in fresh processes, in turns."""
+    runs: dict[str, list[dict]] = {"flat draws": [], "draws of their shape": []}
     for _ in range(compiles):
-        for name, draw in draws.items():
-            lowered = jax.jit(draw).lower(key)
-            start = time.perf_counter()
-            lowered.compile()
-            seconds[name].append(time.perf_counter() - start)
-    digests = {name: _digest(jax.jit(draw)(key)) for name, draw in draws.items()}
+        for form in runs:
+            command = [sys.executable, __file__, "--noise-draws-once", form]
+            done = subprocess.run(command, capture_output=True, text=True, check=True)
+            runs[form].append(json.loads(done.stdout.strip().splitlines()[-1]))
     return {
-        "median_seconds": {name: round(statistics.median(s), 3) for name, s in seconds.items()},
-        "bit_identical": len(set(digests.values())) == 1,
+        "runs": runs,
+        "median_seconds": {
+            form: statistics.median(r["seconds"] for r in rs) for form, rs in runs.items()
+        },
+        "bit_identical": len({r["digest"] for rs in runs.values() for r in rs}) == 1,
     }
 
 
@@ -295,10 +307,14 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--compiles", type=int, default=3, help="compiles per option")
     parser.add_argument("--compile-once", help=argparse.SUPPRESS)
+    parser.add_argument("--noise-draws-once", help=argparse.SUPPRESS)
     parser.add_argument("--out", type=Path)
     args = parser.parse_args()
     if args.compile_once is not None:
         print(json.dumps(compile_once(json.loads(args.compile_once))))
+        return
+    if args.noise_draws_once is not None:
+        print(json.dumps(noise_draws_once(args.noise_draws_once)))
         return
     level = "xla_backend_optimization_level"
     split = "xla_cpu_parallel_codegen_split_count"
