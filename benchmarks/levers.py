@@ -229,19 +229,8 @@ def noise_draws_once(form: str) -> dict:
 
 def noise_draws(compiles: int) -> dict:
     """The two forms of ``noise_draws_once``, each compiled in fresh processes, in turns."""
-    runs: dict[str, list[dict]] = {"flat draws": [], "draws of their shape": []}
-    for _ in range(compiles):
-        for form in runs:
-            command = [sys.executable, __file__, "--noise-draws-once", form]
-            done = subprocess.run(command, capture_output=True, text=True, check=True)
-            runs[form].append(json.loads(done.stdout.strip().splitlines()[-1]))
-    return {
-        "runs": runs,
-        "median_seconds": {
-            form: statistics.median(r["seconds"] for r in rs) for form, rs in runs.items()
-        },
-        "bit_identical": len({r["digest"] for rs in runs.values() for r in rs}) == 1,
-    }
+    forms = {form: form for form in ("flat draws", "draws of their shape")}
+    return _in_fresh_processes("--noise-draws-once", forms, compiles)
 
 
 def _pair(calls: dict, digests: dict, repeats: int) -> dict:
@@ -283,23 +272,33 @@ def compile_once(options: dict) -> dict:
     }
 
 
-def compile_pair(options: dict[str, dict], compiles: int) -> dict:
-    runs = {name: [] for name in options}
+def _in_fresh_processes(flag: str, arguments: dict[str, str], compiles: int) -> dict:
+    """``compiles`` runs of this script with ``flag`` and each named argument, in turns, each
+    in a fresh process (so nothing is compiled already); their results, the median seconds and
+    whether every run computed the same digest."""
+    runs: dict[str, list[dict]] = {name: [] for name in arguments}
     for _ in range(compiles):
-        for name, value in options.items():
-            command = [sys.executable, __file__, "--compile-once", json.dumps(value)]
+        for name, argument in arguments.items():
+            command = [sys.executable, __file__, flag, argument]
             done = subprocess.run(command, capture_output=True, text=True, check=True)
             runs[name].append(json.loads(done.stdout.strip().splitlines()[-1]))
     return {
         "runs": runs,
         "median_seconds": {
-            n: statistics.median(r["seconds"] for r in rs) for n, rs in runs.items()
-        },
-        "median_processor_seconds": {
-            n: statistics.median(r["processor_seconds"] for r in rs) for n, rs in runs.items()
+            name: statistics.median(r["seconds"] for r in rs) for name, rs in runs.items()
         },
         "bit_identical": len({r["digest"] for rs in runs.values() for r in rs}) == 1,
     }
+
+
+def compile_pair(options: dict[str, dict], compiles: int) -> dict:
+    arguments = {name: json.dumps(value) for name, value in options.items()}
+    result = _in_fresh_processes("--compile-once", arguments, compiles)
+    result["median_processor_seconds"] = {
+        name: statistics.median(r["processor_seconds"] for r in rs)
+        for name, rs in result["runs"].items()
+    }
+    return result
 
 
 def main() -> None:
