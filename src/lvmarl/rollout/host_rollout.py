@@ -296,7 +296,7 @@ class HostEvaluator:
         # environments, carried from step to step (as ``rollout.evaluate_episodes`` does)
         acting = Acting(learner)
         memory = acting.fresh_memory((len(seeds), episodes))
-        self._memory = {name: memory[name] for name in ("actor_hidden", "start") if memory}
+        self._memory = {name: memory[name] for name in ("actor_hidden", "start") if name in memory}
 
         def policy(actor_params, observation, memory, keys):
             keys, act_keys = jnp.moveaxis(jax.vmap(jax.random.split)(keys), 1, 0)
