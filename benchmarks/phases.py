@@ -7,7 +7,12 @@ Each phase of one seed's iteration is compiled on its own and timed on the same 
 - ``actors``: the algorithm's scheme over all actors (epochs x minibatches, its diagnostics);
 - ``critics``: the critics' epochs x minibatches;
 - ``update``: all of the update (values, GAE, actors, critics, metrics) as one program;
-- ``iteration``: rollout then update, as one program (what a chunk repeats).
+- ``iteration``: rollout then update, as one program (what a chunk repeats with
+  ``overlap=false``);
+- ``sides_overlapped``: the actors' and the critics' programs called at once from two threads
+  (``training/overlap.py``), from the inputs that ``Learner.prepare`` made;
+- ``iteration_overlapped``: the rollout with ``prepare`` as one program, then the two sides
+  at once (what ``lvmarl train`` runs on a CPU, ``overlap=true``).
 
 A phase's time is the median of ``--repeats`` calls, each waited for. The phases compiled apart
 are not fused with their neighbours, so their sum can differ a little from ``iteration``.
@@ -46,12 +51,15 @@ def _median_seconds(fn, args, repeats: int) -> float:
 
 def measure(variant: str, keys: dict, repeats: int) -> dict:
     """Each phase of ``variant``'s first iteration (fresh state), in milliseconds."""
+    from concurrent.futures import ThreadPoolExecutor
+
     import jax
 
     from lvmarl.config.engine import build
     from lvmarl.config.train import TrainConfig
     from lvmarl.envs import make
     from lvmarl.training.learner import Learner
+    from lvmarl.training.overlap import OverlappedUpdate, lower_side
     from lvmarl.training.program import TrainingProgram
 
     values = {**LVMARL_KEYS, **VARIANTS[variant], **keys}
@@ -96,6 +104,23 @@ def measure(variant: str, keys: dict, repeats: int) -> dict:
         compiled = jax.jit(fn).lower(*args).compile()
         compile_seconds[name] = round(time.perf_counter() - start, 2)
         result[f"{name}_ms"] = round(1000 * _median_seconds(compiled, args, repeats), 2)
+
+    # the overlapped iteration, on states of one seed stacked as a run's [1, ...]
+    states, rollout_states = jax.tree.map(lambda x: x[None], (state, rollout_state))
+    front = jax.jit(program.rollout_and_prepare_seeds).lower(states, rollout_states).compile()
+    _, inputs = front(states, rollout_states)
+    sides = [lower_side(learner, s, states, inputs).compile() for s in ("actors", "critics")]
+    with ThreadPoolExecutor(max_workers=1) as worker:
+        overlapped = OverlappedUpdate(*sides, worker)
+        timed = {
+            "sides_overlapped": (overlapped, (states, inputs)),
+            "iteration_overlapped": (
+                lambda s, r: overlapped(s, front(s, r)[1]),
+                (states, rollout_states),
+            ),
+        }
+        for name, (fn, args) in timed.items():
+            result[f"{name}_ms"] = round(1000 * _median_seconds(fn, args, repeats), 2)
     result["compile_seconds"] = compile_seconds
     result["env_steps_per_iteration"] = config.batch_size
     return result

@@ -18,6 +18,8 @@ from pathlib import Path
 RESULTS = Path(__file__).parent / "results"
 DOCUMENT = Path(__file__).parents[1] / "docs" / "performance.md"
 PHASES = ("rollout", "advantages", "actors", "critics", "update", "iteration")
+# the overlapped iteration's phases (phases.py), where the measurement has them
+OVERLAPPED_PHASES = ("sides_overlapped", "iteration_overlapped")
 
 
 def _source(data: dict, name: str) -> str:
@@ -82,13 +84,15 @@ def phases_table(before: dict, after: dict, peer: dict, names: tuple[str, str, s
             "update": f"{epochs * per_epoch:.1f}",
             "iteration": f"{total:.1f}",
         }
-    for phase in PHASES:
+    overlapped = [p for p in OVERLAPPED_PHASES if f"{p}_ms" in after["phases"][0]]
+    for phase in PHASES + tuple(overlapped):
         cells = []
         for row in after["phases"]:
             old = by_variant.get(row["variant"], {}).get(f"{phase}_ms")
             cells.append(f"{old:.1f}" if old is not None else "–")
             cells.append(f"{row[f'{phase}_ms']:.1f}")
-        lines.append(f"| {phase} | " + " | ".join(cells) + f" | {peer_ms.get(phase, '–')} |")
+        label = phase.replace("_overlapped", ", overlapped")
+        lines.append(f"| {label} | " + " | ".join(cells) + f" | {peer_ms.get(phase, '–')} |")
     lines.append("")
     lines.append(f"Before: {_source(before, names[0])} After: {_source(after, names[1])}")
     lines.append(f"JaxMARL: {_source(peer, names[2])}")

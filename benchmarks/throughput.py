@@ -4,6 +4,8 @@ For each algorithm: env steps/s of training (compile excluded, reported apart) a
 resident memory of a fresh process, at
 - ``paper``: the paper's MPE setting (20 envs x 200 steps, MLP 128x128, 5 epochs, 1 minibatch),
   one seed;
+- ``paper_one_program``: the same with ``overlap=false``, each chunk of iterations one compiled
+  program (the critics trained after the actors, not beside them);
 - ``paper_8_seeds``: the same with 8 seeds in one process (total env steps/s);
 - ``throughput``: 8 seeds x 64 envs x 100 steps, the setting we recommend for sweeps on a CPU.
 
@@ -39,6 +41,7 @@ from typing import Any, NamedTuple
 
 SETTINGS = {
     "paper": {"seeds": 1, "n_envs": 20, "rollout_len": 200},
+    "paper_one_program": {"seeds": 1, "n_envs": 20, "rollout_len": 200, "overlap": "false"},
     "paper_8_seeds": {"seeds": 8, "n_envs": 20, "rollout_len": 200},
     "throughput": {"seeds": 8, "n_envs": 64, "rollout_len": 100},
 }
@@ -46,7 +49,8 @@ ALGOS = ("clip_happo", "happo", "mappo", "ippo", "clip_hatrpo", "hatrpo")
 
 
 class Prepared(NamedTuple):
-    """A compiled chunk of ``iterations`` iterations, ready to be timed."""
+    """A training backend compiled for chunks of ``iterations`` iterations, ready to be
+    timed."""
 
     info: dict
     steps: int  # env steps of one chunk, all seeds
@@ -54,15 +58,16 @@ class Prepared(NamedTuple):
 
 
 def prepare(algo: str, setting: str, iterations: int, env: str) -> Prepared:
-    """Compile ``algo``'s chunk at ``setting`` and run it once untimed (first-call
+    """Build ``algo``'s training backend at ``setting`` as ``lvmarl train`` does (its programs
+    and its evaluation compiled; compile_seconds) and run one chunk untimed (first-call
     allocation)."""
     import jax
 
     from lvmarl.config.engine import build
     from lvmarl.config.train import TrainConfig
     from lvmarl.envs import make
+    from lvmarl.training.backends import JaxBackend
     from lvmarl.training.learner import Learner
-    from lvmarl.training.program import TrainingProgram
 
     values = dict(SETTINGS[setting], algo=algo, env=env, hidden="128,128", ppo_epochs=5)
     values["total_steps"] = values["n_envs"] * values["rollout_len"] * iterations
@@ -71,15 +76,11 @@ def prepare(algo: str, setting: str, iterations: int, env: str) -> Prepared:
     learner = Learner(config, task)
     keys = jax.numpy.stack([jax.random.PRNGKey(i) for i in range(config.seeds)])
     start = time.perf_counter()
-    program = TrainingProgram(learner)
-    carry = [learner.init_seeds(keys), program.acting.init_rollout_seeds(keys)]
-    chunk = program.compile_chunk(*carry, iterations)
+    backend = JaxBackend(learner, keys, [iterations], jax.random.PRNGKey(0))
     compile_seconds = time.perf_counter() - start
 
     def run():
-        states, rollouts, metrics = chunk(*carry)
-        jax.block_until_ready(metrics)
-        carry[:] = [states, rollouts]
+        backend.run(iterations)  # its metrics come back to the host: the chunk has ended
 
     run()
     info = {
@@ -87,6 +88,7 @@ def prepare(algo: str, setting: str, iterations: int, env: str) -> Prepared:
         "setting": setting,
         "env": env,
         "seeds": config.seeds,
+        "overlap": config.overlap,
         "n_envs": config.n_envs,
         "rollout_len": config.rollout_len,
         "iterations_timed": iterations,

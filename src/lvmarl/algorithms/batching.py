@@ -13,9 +13,14 @@ from typing import Any
 import jax
 
 
+def on_cpu() -> bool:
+    """Whether JAX computes on a CPU (its default backend)."""
+    return jax.default_backend() == "cpu"
+
+
 def default_batch() -> int:
     """1 (one item at a time) on a CPU, 0 (all items at once) on accelerators."""
-    return 1 if jax.default_backend() == "cpu" else 0
+    return 1 if on_cpu() else 0
 
 
 def map_leading(fn: Callable[..., Any], args: tuple, batch: int = 0) -> Any:

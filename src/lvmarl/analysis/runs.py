@@ -33,6 +33,7 @@ NON_GROUPING_KEYS = frozenset(
         "checkpoint_interval",
         "keep_checkpoints",
         "update_seed_batch",
+        "overlap",
         "logger",
     }
 )

@@ -5,8 +5,8 @@
 paper's MPE settings (``docs/algorithms.md``, "Defaults and presets"). ``config/presets.py`` holds
 the per-task values of the paper's tables; they apply to every key that is not given explicitly. A
 built configuration holds resolved values only: the task's action space and episode length, and
-an ``update_seed_batch`` chosen for this machine when not given, so that its ``config.yaml``
-replays the same way on any machine.
+an ``update_seed_batch`` and an ``overlap`` chosen for this machine when not given, so that its
+``config.yaml`` replays the same way on any machine.
 """
 
 from __future__ import annotations
@@ -20,6 +20,9 @@ from lvmarl.config.engine import ConfigError, build, field
 
 # CoPPO's ε₂ (docs/algorithms.md says where it comes from)
 COPPO_CLIP_OTHERS = 0.1
+# Keys that change neither a run's numbers nor its state and that each machine chooses for
+# itself unless given: where they were not given, two runs that differ in them are the same.
+MACHINE_CHOSEN_KEYS = ("update_seed_batch", "overlap")
 
 
 def _algorithms() -> tuple[str, ...]:
@@ -119,6 +122,14 @@ class TrainConfig:
         "matmuls are slow there), 0 on accelerators, stored as the number chosen",
         min=0,
     )
+    overlap: bool | None = field(
+        None,
+        "train the critics on a second thread while the actors train (an iteration is then "
+        "three compiled programs, its rollout's, its actors' and its critics', instead of one "
+        "program for a chunk of iterations); the same numbers with MLP networks, recurrent "
+        "ones round differently in float32's last bits; default: true on CPU, false on "
+        "accelerators, stored as chosen",
+    )
     env_workers: int = field(
         0,
         "worker processes stepping host environments (MuJoCo, PettingZoo); 0: this process",
@@ -152,10 +163,13 @@ class TrainConfig:
     def __post_init__(self) -> None:
         # Resolved here, so that no configuration (nor its config.yaml) holds a None that
         # another machine would resolve differently.
-        if self.update_seed_batch is None:
-            from lvmarl.algorithms.batching import default_batch
+        if self.update_seed_batch is None or self.overlap is None:
+            from lvmarl.algorithms.batching import default_batch, on_cpu
 
-            object.__setattr__(self, "update_seed_batch", default_batch())
+            if self.update_seed_batch is None:
+                object.__setattr__(self, "update_seed_batch", default_batch())
+            if self.overlap is None:
+                object.__setattr__(self, "overlap", on_cpu())
         if self.share_actor is None and self.algo in ALGORITHMS:
             object.__setattr__(self, "share_actor", ALGORITHMS[self.algo].share_actor)
 

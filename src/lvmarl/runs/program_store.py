@@ -35,7 +35,7 @@ import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 from jax import export
@@ -276,38 +276,75 @@ class ProgramStore:
             if temporary is not None:
                 Path(temporary).unlink(missing_ok=True)
 
-    def compile(self, name: str, fn: Callable, *args: Any) -> Callable:
-        """``fn(*args)`` compiled for these shapes: a function of arguments with the same
-        structure and shapes as ``args``, returning what ``fn`` returns. In a folder others
-        can write to, ``fn`` is compiled directly and nothing is read or written."""
+    def lower(self, name: str, fn: Callable, *args: Any) -> LoweredProgram:
+        """``fn(*args)`` for these shapes, loaded or traced but not yet compiled: its outputs'
+        shapes, and ``compile()`` for a function of arguments with the same structure and
+        shapes as ``args``, returning what ``fn`` returns. In a folder others can write to,
+        ``fn`` is traced directly and nothing is read or written."""
         if not self.trusted():
-            return jax.jit(fn).lower(*args).compile()
+            return _lowered(jax.jit(fn).lower(*args))
         leaves, in_tree = jax.tree.flatten(args)
         path = self._path(name, leaves, in_tree)
         found = self._load(path)
-        compiled = None
+        lowered = None
         if found is not None and found.fits(leaves, in_tree):
             exported, out_tree = found.exported, found.out_tree
             try:
-                compiled = jax.jit(exported.call).lower(*leaves).compile()
+                lowered = jax.jit(exported.call).lower(*leaves)
                 self.loaded.append(name)
             except Exception:  # an entry that reads but does not fit: traced again, replaced
-                compiled = None
-        if compiled is None:
+                lowered = None
+        if lowered is None:
             exported, out_tree = self._export(fn, leaves, in_tree, path)
-            compiled = jax.jit(exported.call).lower(*leaves).compile()
+            lowered = jax.jit(exported.call).lower(*leaves)
+        out_info = jax.tree.unflatten(
+            out_tree, [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in exported.out_avals]
+        )
 
-        def run(*call_args):
-            return jax.tree.unflatten(out_tree, compiled(*jax.tree.leaves(call_args)))
+        def compile_flat() -> Callable:
+            try:
+                compiled = lowered.compile()
+            except Exception:  # what XLA cannot compile from the store's program: traced again
+                return jax.jit(fn).lower(*args).compile()
 
-        return run
+            def run(*call_args):
+                return jax.tree.unflatten(out_tree, compiled(*jax.tree.leaves(call_args)))
+
+            return run
+
+        return LoweredProgram(out_info, compile_flat)
+
+    def compile(self, name: str, fn: Callable, *args: Any) -> Callable:
+        """``lower(name, fn, *args)``, compiled."""
+        return self.lower(name, fn, *args).compile()
+
+
+class LoweredProgram(NamedTuple):
+    """A program traced (or loaded) for given shapes and not yet compiled: ``out_info``, the
+    shapes of its outputs (a pytree of ``jax.ShapeDtypeStruct``), and ``compile()``, which
+    compiles it (XLA's work, which another thread can do)."""
+
+    out_info: Any
+    compile: Callable[[], Callable]
+
+
+def _lowered(lowered: Any) -> LoweredProgram:
+    return LoweredProgram(lowered.out_info, lowered.compile)
+
+
+def lower_program(
+    store: ProgramStore | None, name: str, fn: Callable, *args: Any
+) -> LoweredProgram:
+    """``fn(*args)`` traced ahead of time, through ``store`` when there is one, for
+    compiling later (``LoweredProgram``)."""
+    if store is not None:
+        try:
+            return store.lower(name, fn, *args)
+        except Exception:  # a program jax.export cannot express: traced as usual
+            pass
+    return _lowered(jax.jit(fn).lower(*args))
 
 
 def compile_program(store: ProgramStore | None, name: str, fn: Callable, *args: Any) -> Callable:
     """``fn(*args)`` compiled ahead of time, through ``store`` when there is one."""
-    if store is not None:
-        try:
-            return store.compile(name, fn, *args)
-        except Exception:  # a program jax.export cannot express: compiled as usual
-            pass
-    return jax.jit(fn).lower(*args).compile()
+    return lower_program(store, name, fn, *args).compile()

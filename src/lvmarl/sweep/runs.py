@@ -30,10 +30,9 @@ FAILED = "failed"
 INTERRUPTED = "interrupted"
 
 # Keys that change neither a run's numbers nor its state: a folder that differs from the sweep's
-# configuration in these only is the same run. update_seed_batch is chosen per machine unless
-# given (a cluster's nodes may choose differently), so it is compared only when given.
+# configuration in these only is the same run. MACHINE_CHOSEN_KEYS are chosen per machine unless
+# given (a cluster's nodes may choose differently), so they are compared only when given.
 _UNCOMPARED = ("out", "progress", "compile_cache", "env_workers")
-_MACHINE_CHOSEN = ("update_seed_batch",)
 # How much of a log the last error line is looked for in.
 _LOG_TAIL_BYTES = 64 * 1024
 _MAX_ERROR = 300
@@ -72,7 +71,7 @@ def folder_state(path: Path) -> tuple[str, str | None]:
 def check_run_folder(path: Path, config: TrainConfig, given: Mapping[str, Any]) -> None:
     """Refuse (``ConfigError``) a folder at ``path`` that is not a run folder, or that holds a
     run of another configuration than ``config``; ``given`` names the keys the sweep gives."""
-    from lvmarl.config.train import TrainConfig
+    from lvmarl.config.train import MACHINE_CHOSEN_KEYS, TrainConfig
 
     if path.exists() and not path.is_dir():
         raise ConfigError(f"{str(path)!r} is a file, not a run folder; remove it or change out=")
@@ -88,7 +87,7 @@ def check_run_folder(path: Path, config: TrainConfig, given: Mapping[str, Any]) 
     except ConfigError as error:
         raise ConfigError(f"{str(path / 'config.yaml')!r}: {error}") from None
     for f in fields(TrainConfig):
-        if f.name in _UNCOMPARED or (f.name in _MACHINE_CHOSEN and f.name not in given):
+        if f.name in _UNCOMPARED or (f.name in MACHINE_CHOSEN_KEYS and f.name not in given):
             continue
         ours, there = getattr(config, f.name), getattr(theirs, f.name)
         if ours != there:

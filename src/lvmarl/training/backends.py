@@ -20,8 +20,10 @@ from lvmarl.envs.snapshot import EnvStateError
 from lvmarl.rollout.acting import Acting
 from lvmarl.rollout.host_rollout import HostEvaluator, HostRollout
 from lvmarl.rollout.jax_evaluation import JaxEvaluator, eval_outcome_metrics
+from lvmarl.runs.program_store import lower_program
 from lvmarl.training.learner import Learner
 from lvmarl.training.nan_guard import hold_stopped, seed_finite
+from lvmarl.training.overlap import compile_overlapped
 from lvmarl.training.program import TrainingProgram
 
 
@@ -69,22 +71,30 @@ class Backend(Protocol):
         ...
 
 
+def _stacked(metrics: list[UpdateMetrics]) -> UpdateMetrics:
+    """Each iteration's metrics [S, ...] -> the chunk's [S, iterations, ...]."""
+    return jax.tree.map(lambda *xs: np.stack(xs, axis=1), *metrics)
+
+
 def mean_returns(returns: np.ndarray) -> np.ndarray:
     """[S, K] episode returns -> [S] means (float64 sums, float32 results)."""
     return np.asarray(returns, np.float64).mean(axis=1).astype(np.float32)
 
 
 class JaxBackend:
-    """A JAX task: every chunk of iterations is one compiled program for all seeds. Its
-    checkpointed state: the learner states and the rollout states (environments included)."""
+    """A JAX task: all seeds' iterations in compiled programs, either every chunk of
+    iterations as one program (``TrainingProgram.compile_chunks``) or, with ``overlap``, each
+    iteration as its rollout's program, then the actors' and the critics' programs at once
+    (``training/overlap.py``). Its checkpointed state: the learner states and the rollout
+    states (environments included)."""
 
     kind = "jax"
     format_version = 1  # a JAX task's checkpoint has not changed since version 1
 
     def __init__(self, learner: Learner, keys: jax.Array, chunk_sizes: list[int], eval_key):
-        # The chunk program needs only the states' shapes, so it is traced and compiled on a
-        # thread of its own while this one makes the states and compiles the evaluation: XLA
-        # compiles without holding the GIL, and the programs share the cores.
+        # The programs need only the states' shapes, so they are traced and compiled on
+        # threads of their own while this one makes the states and compiles the evaluation:
+        # XLA compiles without holding the GIL, and the programs share the cores.
         acting = Acting(learner)
         program = TrainingProgram(learner, acting)
         shapes = self.state_shapes(learner, keys)
@@ -92,17 +102,36 @@ class JaxBackend:
         learner_shapes = jax.tree.map(
             lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype), shapes["learner"]
         )
-        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="lvmarl-compile") as pool:
-            # one program for every chunk: the last one may be shorter
-            chunks = pool.submit(
-                program.compile_chunks, learner_shapes, shapes["rollout"], max(chunk_sizes)
-            )
+        self._outcomes = learner.reports_outcomes
+        self._worker: ThreadPoolExecutor | None = None
+
+        def make_states():
             self.states = learner.init_seeds(keys)
             self.rollouts = acting.init_rollout_seeds(keys)
-            self._outcomes = learner.reports_outcomes
             evaluator = JaxEvaluator(learner)
-            self._evaluate = evaluator.compile_evaluate(self.states, keys, outcomes=self._outcomes)
-            self._chunks = chunks.result()
+            return evaluator.compile_evaluate(self.states, keys, outcomes=self._outcomes)
+
+        if learner.config.overlap:
+            self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lvmarl-critics")
+            front = lower_program(
+                learner.programs,
+                "rollout_and_prepare",
+                program.rollout_and_prepare_seeds,
+                learner_shapes,
+                shapes["rollout"],
+            )
+            compiled = compile_overlapped(
+                learner, front, lambda out: out[1], learner_shapes, self._worker, make_states
+            )
+            self._front, self._update, self._evaluate = compiled
+        else:
+            with ThreadPoolExecutor(max_workers=1, thread_name_prefix="lvmarl-compile") as pool:
+                # one program for every chunk: the last one may be shorter
+                chunks = pool.submit(
+                    program.compile_chunks, learner_shapes, shapes["rollout"], max(chunk_sizes)
+                )
+                self._evaluate = make_states()
+                self._chunks = chunks.result()
         self._eval_key = eval_key
         self._seeds = keys.shape[0]
         self.seconds: dict[str, float] = {}
@@ -133,10 +162,17 @@ class JaxBackend:
         return seed_finite(self.states)
 
     def run(self, iterations: int) -> UpdateMetrics:
-        count = np.int32(iterations)
-        self.states, self.rollouts, metrics = self._chunks(self.states, self.rollouts, count)
-        # [S, chunk size, ...] -> the [S, iterations, ...] that ran
-        return jax.tree.map(lambda m: m[:, :iterations], jax.device_get(metrics))
+        if self._worker is None:
+            count = np.int32(iterations)
+            self.states, self.rollouts, metrics = self._chunks(self.states, self.rollouts, count)
+            # [S, chunk size, ...] -> the [S, iterations, ...] that ran
+            return jax.tree.map(lambda m: m[:, :iterations], jax.device_get(metrics))
+        metrics = []
+        for _ in range(iterations):
+            self.rollouts, inputs = self._front(self.states, self.rollouts)
+            self.states, iteration_metrics = self._update(self.states, inputs)
+            metrics.append(iteration_metrics)
+        return _stacked(jax.device_get(metrics))
 
     def evaluate(self, index: int) -> np.ndarray:
         keys = jax.random.split(jax.random.fold_in(self._eval_key, index), self._seeds)
@@ -148,11 +184,14 @@ class JaxBackend:
         return mean_returns(results.returns)
 
     def close(self) -> None:
-        pass
+        if self._worker is not None:
+            self._worker.shutdown()
 
 
 class HostBackend:
-    """A host task: environments stepped from Python, then the compiled update. Its
+    """A host task: environments stepped from Python, then the compiled update (with
+    ``overlap``, ``Learner.prepare``'s program, then the actors' and the critics' at once:
+    ``training/overlap.py``). Its
     checkpointed state: the learner states, the action-sampling keys and (recurrent networks)
     the hidden states, and the environments' complete states as the checkpoint's
     ``environments`` item where they can be saved (``checkpoint_items``). The environments are
@@ -170,7 +209,21 @@ class HostBackend:
         self.rollout = HostRollout(task, learner, seeds, keys, config.env_workers, iteration)
         self.evaluator = HostEvaluator(task, learner, seeds, config.eval_episodes, 0)
         self.rollout.warm_up(self.states.actor_params, self._critic_params())
-        self.update = learner.compile_update(self.states, self.rollout.trajectory_shapes())
+        trajectories = self.rollout.trajectory_shapes()
+        self._worker: ThreadPoolExecutor | None = None
+        if config.overlap:
+            self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lvmarl-critics")
+            prepare = lower_program(
+                learner.programs, "prepare", learner.prepare_seeds, self.states, trajectories
+            )
+            prepared, overlapped, _ = compile_overlapped(
+                learner, prepare, lambda out: out, self.states, self._worker
+            )
+            self.update = lambda states, trajectory: overlapped(
+                states, prepared(states, trajectory)
+            )
+        else:
+            self.update = learner.compile_update(self.states, trajectories)
         self.seconds = {"update": 0.0}
         self.eval_extras: dict[str, np.ndarray] = {}
 
@@ -223,7 +276,7 @@ class HostBackend:
             metrics.append(jax.device_get(m))
             self.seconds["update"] += time.perf_counter() - start
         self.seconds.update(self.rollout.seconds)
-        return jax.tree.map(lambda *xs: np.stack(xs, axis=1), *metrics)
+        return _stacked(metrics)
 
     def evaluate(self, index: int) -> np.ndarray:
         return self.evaluator(self.states.actor_params, index)
@@ -231,6 +284,8 @@ class HostBackend:
     def close(self) -> None:
         self.rollout.close()
         self.evaluator.close()
+        if self._worker is not None:
+            self._worker.shutdown()
 
 
 def backend_class(task: Any) -> type[JaxBackend] | type[HostBackend]:

@@ -17,7 +17,7 @@ A JAX task's rollout and update run together in ``training/program.py``.
 from __future__ import annotations
 
 import functools
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -38,6 +38,57 @@ from lvmarl.rollout.jax_rollout import Transition, outcome_means
 from lvmarl.runs.program_store import ProgramStore, compile_program
 from lvmarl.training.samples import ChunkSamples, StepSamples, step_major
 from lvmarl.training.state import LearnerState
+
+
+class ActorInputs(NamedTuple):
+    """The actors' part of ``Learner.prepare``: samples [N, B, ...] (``ActorBatch``), the update
+    order [N], the scheme's key and the learning rate []."""
+
+    data: ActorBatch
+    order: jax.Array
+    key: jax.Array
+    learning_rate: jax.Array
+
+
+class CriticInputs(NamedTuple):
+    """The critics' part of ``Learner.prepare``: their batch (``critic_batch``), key and
+    learning rate []."""
+
+    batch: CriticBatch
+    key: jax.Array
+    learning_rate: jax.Array
+
+
+class UpdateInputs(NamedTuple):
+    """What ``Learner.prepare`` makes of a trajectory. key: the state's next key; iteration,
+    env_steps: the counts after this iteration; scalars: the iteration's metrics known before
+    training (train_return, episodes, value_mean and the task's outcomes)."""
+
+    actors: ActorInputs
+    critics: CriticInputs
+    key: jax.Array
+    iteration: jax.Array
+    env_steps: jax.Array
+    scalars: dict[str, jax.Array]
+
+
+class ActorsUpdate(NamedTuple):
+    """``Learner.update_actors``: the actors' new parameters and optimizer state [P, ...], and
+    the scheme's ``UpdateMetrics`` (by position and by agent)."""
+
+    params: Any
+    opt_state: Any
+    metrics: UpdateMetrics
+
+
+class CriticsUpdate(NamedTuple):
+    """``Learner.update_critics``: the critics' new parameters, optimizer state and ValueNorm
+    state [C, ...], and the loss [] averaged over every step."""
+
+    params: Any
+    opt_state: Any
+    value_norm: Any
+    loss: jax.Array
 
 
 def _stack(trees: list[Any]) -> Any:
@@ -435,8 +486,19 @@ class Learner:
         every actor (by the algorithm's scheme), then the critics.
 
         Returns the new state and the ``UpdateMetrics``: the scheme's by position and by agent,
-        and the iteration's scalars (returns, episodes, the critic's loss, ...).
+        and the iteration's scalars (returns, episodes, the critic's loss, ...). The same as
+        ``prepare``, then ``update_actors`` and ``update_critics`` (which depend only on what
+        ``prepare`` made, so they may run side by side), then ``assemble``.
         """
+        inputs = self.prepare(state, trajectory)
+        actors = self.update_actors(state, inputs)
+        critics = self.update_critics(state, inputs)
+        return self.assemble(state, inputs, actors, critics)
+
+    def prepare(self, state: LearnerState, trajectory: Transition) -> UpdateInputs:
+        """Everything the actors' and the critics' training take from one seed's trajectory
+        [T, E, ...]: values and GAE, the actors' samples [N, T·E, ...] and order, the critics'
+        batch, the iteration's keys and learning rates, and its scalars."""
         c = self.config
         tr = trajectory
         key, key_order, key_actor, key_critic = jax.random.split(state.key, 4)
@@ -451,15 +513,6 @@ class Learner:
         order = jnp.arange(self.num_agents)
         if self.spec.update == "sequential" and not c.fixed_order:
             order = jax.random.permutation(key_order, self.num_agents)
-        actor_params, actor_opt, actor_metrics = self.actor_scheme(
-            state.actor_params, state.actor_opt_state, data, order, key_actor, actor_lr
-        )
-
-        critic_params, critic_opt, norm, critic_loss = self.train_critics(
-            state, self.critic_batch(tr, critic_outputs, returns), key_critic, critic_lr
-        )
-
-        env_steps = state.env_steps + tr.reward.size
         done = (tr.terminated | tr.truncated).astype(jnp.float32)
         episodes = done.sum()
         scalars = dict(
@@ -467,22 +520,52 @@ class Learner:
                 episodes > 0, (tr.episode_return * done).sum() / jnp.maximum(episodes, 1), jnp.nan
             ),
             episodes=episodes,
-            critic_loss=critic_loss,
             value_mean=values.mean(),
-            env_steps=env_steps,
         )
         if self.reports_outcomes:
             scalars.update(outcome_means(tr.outcome, done))
-        metrics = UpdateMetrics(scalars, actor_metrics.by_position, actor_metrics.by_agent)
-        new_state = state.replace(
-            actor_params=actor_params,
-            actor_opt_state=actor_opt,
-            critic_params=critic_params,
-            critic_opt_state=critic_opt,
-            value_norm=norm,
+        return UpdateInputs(
+            actors=ActorInputs(data, order, key_actor, actor_lr),
+            critics=CriticInputs(
+                self.critic_batch(tr, critic_outputs, returns), key_critic, critic_lr
+            ),
             key=key,
             iteration=state.iteration + 1,
-            env_steps=env_steps,
+            env_steps=state.env_steps + tr.reward.size,
+            scalars=scalars,
+        )
+
+    def update_actors(self, state: LearnerState, inputs: UpdateInputs) -> ActorsUpdate:
+        """The actors' training by the algorithm's scheme, from ``prepare``'s inputs."""
+        a = inputs.actors
+        params, opt_state, metrics = self.actor_scheme(
+            state.actor_params, state.actor_opt_state, a.data, a.order, a.key, a.learning_rate
+        )
+        return ActorsUpdate(params, opt_state, metrics)
+
+    def update_critics(self, state: LearnerState, inputs: UpdateInputs) -> CriticsUpdate:
+        """The critics' epochs × minibatches, from ``prepare``'s inputs."""
+        c = inputs.critics
+        return CriticsUpdate(*self.train_critics(state, c.batch, c.key, c.learning_rate))
+
+    @staticmethod
+    def assemble(
+        state: LearnerState, inputs: UpdateInputs, actors: ActorsUpdate, critics: CriticsUpdate
+    ) -> tuple[LearnerState, UpdateMetrics]:
+        """The new state and the iteration's ``UpdateMetrics`` from the parts. It computes
+        nothing, so it serves one seed's state inside a program and states stacked over seeds
+        [S, ...] outside one alike."""
+        scalars = dict(inputs.scalars, critic_loss=critics.loss, env_steps=inputs.env_steps)
+        metrics = UpdateMetrics(scalars, actors.metrics.by_position, actors.metrics.by_agent)
+        new_state = state.replace(
+            actor_params=actors.params,
+            actor_opt_state=actors.opt_state,
+            critic_params=critics.params,
+            critic_opt_state=critics.opt_state,
+            value_norm=critics.value_norm,
+            key=inputs.key,
+            iteration=inputs.iteration,
+            env_steps=inputs.env_steps,
         )
         return new_state, metrics
 
@@ -491,6 +574,10 @@ class Learner:
     def update_seeds(self, states: LearnerState, trajectories: Transition):
         """``update`` for every seed: states [S, ...], trajectories [S, T, E, ...]."""
         return map_leading(self.update, (states, trajectories), self.update_seed_batch)
+
+    def prepare_seeds(self, states: LearnerState, trajectories: Transition) -> UpdateInputs:
+        """``prepare`` for every seed: states [S, ...], trajectories [S, T, E, ...]."""
+        return map_leading(self.prepare, (states, trajectories), self.update_seed_batch)
 
     def compile_update(self, states: LearnerState, trajectories: Transition):
         """Compile ``update_seeds`` for trajectories of the given shapes (host tasks); the input

@@ -30,6 +30,19 @@ class TrainingProgram:
         state, metrics = self.learner.update(state, trajectory)
         return state, rollout_state, metrics
 
+    def rollout_and_prepare(self, state: LearnerState, rollout_state: RolloutState):
+        """One iteration's rollout of one seed and the update's inputs made of it
+        (``Learner.prepare``): (rollout_state, ``UpdateInputs``). The rest of the iteration is
+        ``Learner.update_actors`` and ``update_critics`` (``training/overlap.py``)."""
+        rollout_state, trajectory = self.acting.rollout(state, rollout_state)
+        return rollout_state, self.learner.prepare(state, trajectory)
+
+    def rollout_and_prepare_seeds(self, states: LearnerState, rollout_states: RolloutState):
+        """``rollout_and_prepare`` of every seed [S, ...], ``update_seed_batch`` at a time."""
+        return map_leading(
+            self.rollout_and_prepare, (states, rollout_states), self.learner.update_seed_batch
+        )
+
     def run_chunk(
         self,
         states: LearnerState,

@@ -25,9 +25,8 @@ if typing.TYPE_CHECKING:
 TRIALS = "trials"
 LOGS = "logs"
 # Keys that change neither a trial's numbers nor its score: a study that differs from the
-# command in these only is the same study. update_seed_batch is chosen per machine unless given.
+# command in these only is the same study; MACHINE_CHOSEN_KEYS count only where given.
 _UNCOMPARED = ("out", "progress", "compile_cache", "env_workers")
-_MACHINE_CHOSEN = ("update_seed_batch",)
 
 
 @dataclass(frozen=True)
@@ -232,13 +231,15 @@ def _grid_size(entries: Sequence[Entry]) -> int:
 def _identity(
     options: TuneConfig, fixed: Mapping[str, Any], entries: Sequence[Entry], base: TrainConfig
 ) -> dict[str, Any]:
+    from lvmarl.config.train import MACHINE_CHOSEN_KEYS
+
     searched = {key for entry in entries for key in entry.keys}
     train = {
         key: value
         for key, value in to_dict(base).items()
         if key not in searched
         and key not in _UNCOMPARED
-        and (key not in _MACHINE_CHOSEN or key in fixed)
+        and (key not in MACHINE_CHOSEN_KEYS or key in fixed)
     }
     objective: dict[str, Any] = {"objective": options.objective, "metric": options.metric}
     if options.objective == "last":

@@ -1,0 +1,104 @@
+"""The actors and the critics trained at the same time, on two threads.
+
+Once ``Learner.prepare`` has made its inputs of a trajectory (values, advantages, each side's
+samples, keys and learning rates), the actors and the critics train on data of their own from
+parameters of their own: neither reads what the other writes. In one compiled program XLA's CPU
+backend runs their loops one after the other, and their matrix products are too small to keep
+a second core busy. ``OverlappedUpdate`` compiles them as two programs and calls the critics'
+from a worker thread while the actors' runs on the calling one (XLA runs a program without
+holding Python's lock), so an iteration costs the actors' time instead of both sides' on two
+cores. Each program computes what the same part computes inside ``Learner.update``: with MLP
+networks the numbers are the same bit for bit (tests/test_overlap.py). A recurrent network's
+GRU is compiled into different fused kernels when its parts are programs of their own, which
+round differently in float32's last bits.
+
+``compile_overlapped`` compiles the program that makes the inputs (the rollout with
+``prepare`` for a JAX task, ``prepare`` alone for a host task) and the two sides' programs on
+worker threads at once, while the calling thread does other work.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any, Literal, NamedTuple
+
+import jax
+
+from lvmarl.algorithms.batching import map_leading
+from lvmarl.runs.program_store import LoweredProgram, lower_program
+from lvmarl.training.learner import Learner, UpdateInputs
+from lvmarl.training.state import LearnerState
+
+
+def _finished(program: Callable, *args: Any) -> Any:
+    return jax.block_until_ready(program(*args))
+
+
+class OverlappedUpdate:
+    """``Learner.update`` of every seed from ``prepare``'s inputs, as two compiled programs run
+    at once: ``(states [S, ...], inputs [S, ...]) -> (states, UpdateMetrics [S, ...])``.
+
+    actors, critics: the compiled ``update_actors`` and ``update_critics`` of every seed
+    (``lower_side``); worker: the thread the critics' program is called from."""
+
+    def __init__(self, actors: Callable, critics: Callable, worker: ThreadPoolExecutor):
+        self._actors = actors
+        self._critics = critics
+        self._worker = worker
+
+    def __call__(self, states: LearnerState, inputs: UpdateInputs):
+        critics = self._worker.submit(_finished, self._critics, states, inputs)
+        actors = _finished(self._actors, states, inputs)
+        return Learner.assemble(states, inputs, actors, critics.result())
+
+
+def lower_side(
+    learner: Learner, side: Literal["actors", "critics"], states: Any, inputs: Any
+) -> LoweredProgram:
+    """The program of one side (``update_actors`` or ``update_critics``) for every seed, traced
+    (through the learner's program store) for states [S, ...] and inputs [S, ...] of these
+    shapes."""
+    update = learner.update_actors if side == "actors" else learner.update_critics
+    batch = learner.update_seed_batch
+
+    def program(states, inputs):
+        return map_leading(update, (states, inputs), batch)
+
+    return lower_program(learner.programs, f"update_{side}", program, states, inputs)
+
+
+class Overlapped(NamedTuple):
+    """What ``compile_overlapped`` compiled: the program that makes the inputs, the update,
+    and what ``during`` returned."""
+
+    front: Callable
+    update: OverlappedUpdate
+    during: Any
+
+
+def compile_overlapped(
+    learner: Learner,
+    front: LoweredProgram,
+    inputs: Callable[[Any], Any],
+    states: Any,
+    worker: ThreadPoolExecutor,
+    during: Callable[[], Any] = lambda: None,
+) -> Overlapped:
+    """Compile ``front`` (traced, its outputs holding the seeds' ``UpdateInputs``) and the two
+    sides' programs on worker threads while ``during()`` runs on this one.
+
+    inputs: picks the ``UpdateInputs`` shapes out of ``front.out_info``; states: the learner
+    states' shapes [S, ...]; worker: the thread the update calls the critics from."""
+    inputs_shapes = inputs(front.out_info)
+
+    def side(name: Literal["actors", "critics"]) -> Callable:
+        return lower_side(learner, name, states, inputs_shapes).compile()
+
+    with ThreadPoolExecutor(max_workers=2, thread_name_prefix="lvmarl-compile") as pool:
+        compiled_front = pool.submit(front.compile)
+        actors = pool.submit(side, "actors")
+        critics = pool.submit(side, "critics")
+        done = during()
+        update = OverlappedUpdate(actors.result(), critics.result(), worker)
+        return Overlapped(compiled_front.result(), update, done)

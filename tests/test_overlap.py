@@ -1,0 +1,99 @@
+"""The actors and the critics trained at once on two threads (training/overlap.py): the same
+numbers as the one-program update, and the same run either way."""
+
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+
+import jax
+import numpy as np
+import pytest
+
+from lvmarl.config.train import make_config, make_task
+from lvmarl.rollout.acting import Acting
+from lvmarl.training.learner import Learner
+from lvmarl.training.loop import train
+from lvmarl.training.overlap import OverlappedUpdate, lower_side
+
+SMALL = dict(
+    env="mpe/simple_spread",
+    n_envs=2,
+    rollout_len=10,
+    hidden=(8, 8),
+    ppo_epochs=2,
+    num_minibatches=2,
+    critic_epochs=2,
+    critic_minibatches=2,
+)
+
+
+def _leaves_equal(a, b) -> None:
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+@pytest.mark.parametrize(
+    "keys",
+    [
+        {"algo": "ippo", "action_space": "discrete"},  # a critic and an actor per agent
+        {"algo": "clip_happo"},  # the sequential scheme, a centralized critic
+        {"algo": "mappo", "state": "FP", "recurrent": True, "chunk_length": 5},
+    ],
+    ids=["ippo", "clip_happo", "mappo-FP-recurrent"],
+)
+def test_overlapped_update_computes_the_update(keys):
+    """Two seeds' ``prepare`` then the two sides' programs called from two threads give the
+    states and metrics of ``update_seeds`` (one program): bit for bit with MLP networks, to
+    float32 rounding with recurrent ones."""
+    config = make_config({**SMALL, **keys, "seeds": 2})
+    learner = Learner(config, make_task(config))
+    seed_keys = jax.random.split(jax.random.PRNGKey(7), 2)
+    states = learner.init_seeds(seed_keys)
+    acting = Acting(learner)
+    _, trajectories = jax.jit(jax.vmap(acting.rollout))(
+        states, acting.init_rollout_seeds(seed_keys)
+    )
+    expected_states, expected_metrics = jax.jit(learner.update_seeds)(states, trajectories)
+
+    inputs = jax.jit(learner.prepare_seeds)(states, trajectories)
+    actors = lower_side(learner, "actors", states, inputs).compile()
+    critics = lower_side(learner, "critics", states, inputs).compile()
+    with ThreadPoolExecutor(max_workers=1) as worker:
+        new_states, metrics = OverlappedUpdate(actors, critics, worker)(states, inputs)
+
+    assert jax.tree.structure(metrics) == jax.tree.structure(expected_metrics)
+    if not keys.get("recurrent"):
+        _leaves_equal(new_states, expected_states)
+        _leaves_equal(metrics, expected_metrics)
+    else:  # the GRU's fused kernels differ between the programs: float32's last bits
+        for got, want in zip(
+            jax.tree.leaves((new_states, metrics)),
+            jax.tree.leaves((expected_states, expected_metrics)),
+            strict=True,
+        ):
+            np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "env", ["mpe/simple_spread", "pettingzoo/mpe2_simple_spread"], ids=["jax", "host"]
+)
+def test_a_run_is_the_same_with_and_without_overlap(tmp_path, env):
+    """metrics.csv of a JAX task's run and of a host task's run, byte for byte, with the
+    overlapped update (the CPU default) and with one program."""
+    keys = dict(
+        SMALL,
+        env=env,
+        algo="happo",
+        seeds=2,
+        total_steps=60,
+        log_interval=2,
+        eval_interval=2,
+        eval_episodes=2,
+        progress=False,
+    )
+    assert make_config(keys).overlap  # the default on a CPU
+    train(make_config({**keys, "overlap": True}), out=tmp_path / "on")
+    train(make_config({**keys, "overlap": False}), out=tmp_path / "off")
+    on = (tmp_path / "on" / "metrics.csv").read_bytes()
+    assert on == (tmp_path / "off" / "metrics.csv").read_bytes()
+    assert len(on.splitlines()) == 1 + 2 * 3  # the header, 3 iterations of 2 seeds
