@@ -92,9 +92,9 @@ class JaxBackend:
     format_version = 1  # a JAX task's checkpoint has not changed since version 1
 
     def __init__(self, learner: Learner, keys: jax.Array, chunk_sizes: list[int], eval_key):
-        # The programs need only the states' shapes, so they are traced and compiled on
-        # threads of their own while this one makes the states and compiles the evaluation:
-        # XLA compiles without holding the GIL, and the programs share the cores.
+        # The programs need only the states' shapes, so they are traced and compiled while
+        # another thread makes the states and compiles the evaluation: XLA compiles without
+        # holding the GIL, and the programs share the cores.
         acting = Acting(learner)
         program = TrainingProgram(learner, acting)
         shapes = self.state_shapes(learner, keys)
@@ -113,15 +113,18 @@ class JaxBackend:
 
         if learner.config.overlap:
             self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lvmarl-critics")
-            front = lower_program(
-                learner.programs,
-                "rollout_and_prepare",
-                program.rollout_and_prepare_seeds,
-                learner_shapes,
-                shapes["rollout"],
-            )
+
+            def lower_front():
+                return lower_program(
+                    learner.programs,
+                    "rollout_and_prepare",
+                    program.rollout_and_prepare_seeds,
+                    learner_shapes,
+                    shapes["rollout"],
+                )
+
             compiled = compile_overlapped(
-                learner, front, lambda out: out[1], learner_shapes, self._worker, make_states
+                learner, lower_front, lambda out: out[1], learner_shapes, self._worker, make_states
             )
             self._front, self._update, self._evaluate = compiled
         else:
@@ -213,11 +216,14 @@ class HostBackend:
         self._worker: ThreadPoolExecutor | None = None
         if config.overlap:
             self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lvmarl-critics")
-            prepare = lower_program(
-                learner.programs, "prepare", learner.prepare_seeds, self.states, trajectories
-            )
+
+            def lower_prepare():
+                return lower_program(
+                    learner.programs, "prepare", learner.prepare_seeds, self.states, trajectories
+                )
+
             prepared, overlapped, _ = compile_overlapped(
-                learner, prepare, lambda out: out, self.states, self._worker
+                learner, lower_prepare, lambda out: out, self.states, self._worker
             )
             self.update = lambda states, trajectory: overlapped(
                 states, prepared(states, trajectory)

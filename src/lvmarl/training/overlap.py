@@ -13,8 +13,8 @@ GRU is compiled into different fused kernels when its parts are programs of thei
 round differently in float32's last bits.
 
 ``compile_overlapped`` compiles the program that makes the inputs (the rollout with
-``prepare`` for a JAX task, ``prepare`` alone for a host task) and the two sides' programs on
-worker threads at once, while the calling thread does other work.
+``prepare`` for a JAX task, ``prepare`` alone for a host task) and the two sides' programs at
+once, beside other work (the states' initialization and the evaluation's compile).
 """
 
 from __future__ import annotations
@@ -79,26 +79,30 @@ class Overlapped(NamedTuple):
 
 def compile_overlapped(
     learner: Learner,
-    front: LoweredProgram,
+    lower_front: Callable[[], LoweredProgram],
     inputs: Callable[[Any], Any],
     states: Any,
     worker: ThreadPoolExecutor,
     during: Callable[[], Any] = lambda: None,
 ) -> Overlapped:
-    """Compile ``front`` (traced, its outputs holding the seeds' ``UpdateInputs``) and the two
-    sides' programs on worker threads while ``during()`` runs on this one.
+    """Trace the program that makes the inputs (``lower_front()``, its outputs holding the
+    seeds' ``UpdateInputs``) on this thread while ``during()`` runs on a worker thread, then
+    compile it and the two sides' programs on worker threads too.
 
-    inputs: picks the ``UpdateInputs`` shapes out of ``front.out_info``; states: the learner
-    states' shapes [S, ...]; worker: the thread the update calls the critics from."""
-    inputs_shapes = inputs(front.out_info)
+    inputs: picks the ``UpdateInputs`` shapes out of the traced program's ``out_info``;
+    states: the learner states' shapes [S, ...]; worker: the thread the update calls the
+    critics from. Tracing holds Python's lock and XLA's compiles do not, so the traces run
+    while the other threads compile."""
+    with ThreadPoolExecutor(max_workers=3, thread_name_prefix="lvmarl-compile") as pool:
+        done = pool.submit(during)
+        front = lower_front()
+        inputs_shapes = inputs(front.out_info)
 
-    def side(name: Literal["actors", "critics"]) -> Callable:
-        return lower_side(learner, name, states, inputs_shapes).compile()
+        def side(name: Literal["actors", "critics"]) -> Callable:
+            return lower_side(learner, name, states, inputs_shapes).compile()
 
-    with ThreadPoolExecutor(max_workers=2, thread_name_prefix="lvmarl-compile") as pool:
         compiled_front = pool.submit(front.compile)
         actors = pool.submit(side, "actors")
-        critics = pool.submit(side, "critics")
-        done = during()
-        update = OverlappedUpdate(actors.result(), critics.result(), worker)
-        return Overlapped(compiled_front.result(), update, done)
+        critics = side("critics")
+        update = OverlappedUpdate(actors.result(), critics, worker)
+        return Overlapped(compiled_front.result(), update, done.result())
