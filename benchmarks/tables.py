@@ -233,7 +233,9 @@ def side_by_side_table(data: dict, name: str) -> str:
     lines += [
         "",
         f"Each rate: the median of {first['repeats']} chunks of {first['iterations_timed']} "
-        "iterations, every entry's chunks in turns; env steps of all seeds together.",
+        "iterations, every entry's chunks in turns; env steps of all seeds together. Compile: "
+        "building the training backend as `lvmarl train` does (its programs, the states and "
+        "the evaluation's program).",
         _cite(data, name),
     ]
     return "\n".join(lines)
@@ -337,6 +339,37 @@ def host_table(data: dict, name: str) -> str:
     return "\n".join(lines)
 
 
+def overlap_table(data: dict, name: str) -> str:
+    """``throughput.py --side-by-side`` at ``paper_overlapped`` (overlap=true) and
+    ``paper_one_program`` (overlap=false): each algorithm's two rates and their ratio."""
+    rates: dict[str, dict[str, dict]] = {}
+    for row in data["results"]:
+        if "error" not in row:
+            rates.setdefault(row["algo"], {})[row["setting"]] = row
+    lines = [
+        "| algo | one program: env steps/s | overlapped: env steps/s | overlapped / one program "
+        "| compile, one program (s) | compile, overlapped (s) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for algo, by_setting in rates.items():
+        one, both = by_setting["paper_one_program"], by_setting["paper_overlapped"]
+        ratio = both["env_steps_per_second"] / one["env_steps_per_second"]
+        lines.append(
+            f"| {algo} | {one['env_steps_per_second']:,.0f} | {both['env_steps_per_second']:,.0f} "
+            f"| {ratio:.2f} | {one['compile_seconds']:.1f} | {both['compile_seconds']:.1f} |"
+        )
+    first = data["results"][0]
+    lines += [
+        "",
+        f"The paper's MPE setting, one seed; each rate the median of {first['repeats']} chunks "
+        f"of {first['iterations_timed']} iterations, every entry's chunks in turns in one "
+        "process; compile: building the training backend (its programs, the states and the "
+        "evaluation's program).",
+        _cite(data, name),
+    ]
+    return "\n".join(lines)
+
+
 def sections(results: Path = RESULTS) -> dict[str, str]:
     """Every generated block of docs/performance.md, by name. A block whose JSON is not
     committed is left out (and the document's check then names it)."""
@@ -398,6 +431,8 @@ def sections(results: Path = RESULTS) -> dict[str, str]:
         )
     if have("levers.json"):
         blocks["levers"] = levers_table(load("levers.json"), "levers.json")
+    if have("overlap.json"):
+        blocks["overlap"] = overlap_table(load("overlap.json"), "overlap.json")
     return blocks
 
 

@@ -4,8 +4,9 @@ For each algorithm: env steps/s of training (compile excluded, reported apart) a
 resident memory of a fresh process, at
 - ``paper``: the paper's MPE setting (20 envs x 200 steps, MLP 128x128, 5 epochs, 1 minibatch),
   one seed;
-- ``paper_one_program``: the same with ``overlap=false``, each chunk of iterations one compiled
-  program (the critics trained after the actors, not beside them);
+- ``paper_overlapped`` and ``paper_one_program``: the same with ``overlap=true`` (the actors
+  and the critics trained at once on two threads) and ``overlap=false`` (each chunk of
+  iterations one compiled program, the default at this setting);
 - ``paper_8_seeds``: the same with 8 seeds in one process (total env steps/s);
 - ``throughput``: 8 seeds x 64 envs x 100 steps, the setting we recommend for sweeps on a CPU.
 
@@ -41,6 +42,7 @@ from typing import Any, NamedTuple
 
 SETTINGS = {
     "paper": {"seeds": 1, "n_envs": 20, "rollout_len": 200},
+    "paper_overlapped": {"seeds": 1, "n_envs": 20, "rollout_len": 200, "overlap": "true"},
     "paper_one_program": {"seeds": 1, "n_envs": 20, "rollout_len": 200, "overlap": "false"},
     "paper_8_seeds": {"seeds": 8, "n_envs": 20, "rollout_len": 200},
     "throughput": {"seeds": 8, "n_envs": 64, "rollout_len": 100},

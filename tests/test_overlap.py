@@ -97,3 +97,19 @@ def test_a_run_is_the_same_with_and_without_overlap(tmp_path, env):
     on = (tmp_path / "on" / "metrics.csv").read_bytes()
     assert on == (tmp_path / "off" / "metrics.csv").read_bytes()
     assert len(on.splitlines()) == 1 + 2 * 3  # the header, 3 iterations of 2 seeds
+
+
+def test_overlap_defaults_to_the_products_size_on_a_cpu():
+    """On a CPU the default overlaps where an update step's samples times its widest layer
+    are at most ``OVERLAP_MAX_PRODUCT`` (JaxMARL's IPPO settings), not at the paper's MPE
+    setting (4,000 samples of 128 units), and a given value is kept."""
+    from lvmarl.config.train import OVERLAP_MAX_PRODUCT
+
+    assert jax.default_backend() == "cpu"
+    peer = dict(n_envs=16, rollout_len=128, hidden=(64, 64), num_minibatches=4)
+    assert make_config({**peer, "critic_minibatches": 4}).overlap
+    # the largest minibatch decides: one critic minibatch of all 2,048 samples
+    assert 2048 * 64 <= OVERLAP_MAX_PRODUCT and make_config(peer).overlap
+    assert 4000 * 128 > OVERLAP_MAX_PRODUCT and not make_config({}).overlap
+    assert make_config({"overlap": True}).overlap
+    assert not make_config({**peer, "overlap": False}).overlap

@@ -23,6 +23,11 @@ COPPO_CLIP_OTHERS = 0.1
 # Keys that change neither a run's numbers nor its state and that each machine chooses for
 # itself unless given: where they were not given, two runs that differ in them are the same.
 MACHINE_CHOSEN_KEYS = ("update_seed_batch", "overlap")
+# overlap's default on a CPU: the actors and the critics train at once when an update step's
+# samples times its widest layer are at most this; above it XLA's products use both cores
+# already, and two programs at once ran no faster (docs/performance.md, "The actors and the
+# critics at once")
+OVERLAP_MAX_PRODUCT = 1 << 18
 
 
 def _algorithms() -> tuple[str, ...]:
@@ -127,8 +132,10 @@ class TrainConfig:
         "train the critics on a second thread while the actors train (an iteration is then "
         "three compiled programs, its rollout's, its actors' and its critics', instead of one "
         "program for a chunk of iterations); the same numbers with MLP networks, recurrent "
-        "ones round differently in float32's last bits; default: true on CPU, false on "
-        "accelerators, stored as chosen",
+        "ones round differently in float32's last bits; default: true on a CPU when the "
+        "update's products are small (samples per minibatch times the widest layer at most "
+        f"{OVERLAP_MAX_PRODUCT:,}; larger ones keep both cores busy already), false otherwise "
+        "and on accelerators; stored as chosen",
     )
     env_workers: int = field(
         0,
@@ -169,7 +176,7 @@ class TrainConfig:
             if self.update_seed_batch is None:
                 object.__setattr__(self, "update_seed_batch", default_batch())
             if self.overlap is None:
-                object.__setattr__(self, "overlap", on_cpu())
+                object.__setattr__(self, "overlap", on_cpu() and self._small_products())
         if self.share_actor is None and self.algo in ALGORITHMS:
             object.__setattr__(self, "share_actor", ALGORITHMS[self.algo].share_actor)
 
@@ -181,6 +188,13 @@ class TrainConfig:
         algo = str(values.get("algo", fields["algo"].default))
         env = str(values.get("env", fields["env"].default))
         return preset_for(algo, env)
+
+    def _small_products(self) -> bool:
+        """Whether the update's largest minibatch times its widest layer is at most
+        ``OVERLAP_MAX_PRODUCT`` (the default of ``overlap``)."""
+        samples = self.n_envs * self.rollout_len
+        minibatch = samples // max(1, min(self.num_minibatches, self.critic_minibatches))
+        return minibatch * max(self.hidden) <= OVERLAP_MAX_PRODUCT
 
     @property
     def batch_size(self) -> int:
