@@ -27,7 +27,7 @@ from lvmarl.config.experiments import (
     plan_experiment,
     runs_of,
 )
-from lvmarl.config.train import TrainConfig, preset_for
+from lvmarl.config.train import MACHINE_CHOSEN_KEYS, TrainConfig, preset_for
 from lvmarl.envs.registry import is_known
 
 pytestmark = pytest.mark.xdist_group("experiment")
@@ -390,7 +390,9 @@ def test_the_cpu_budget_reuses_the_random_order_20_thread_runs(tmp_path):
         same_algo = [c for c in threads + fixed if c.algo == config.algo]
         assert len(same_algo) == 3
         for other in same_algo:
-            assert replace(other, n_envs=20, fixed_order=False) == config
+            # the keys a machine chooses follow the sizes (overlap), and are no run's identity
+            chosen = {key: getattr(config, key) for key in MACHINE_CHOSEN_KEYS}
+            assert replace(other, n_envs=20, fixed_order=False, **chosen) == config
     humanoid = _cpu_runs("paper/variance", "Humanoid-17x1", tmp_path)
     assert {(c.total_steps, c.seeds) for c in humanoid} == {(500_000, 1)}
     assert {c.algo for c in humanoid} == {"clip_happo", "happo"}

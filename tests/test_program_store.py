@@ -125,15 +125,28 @@ def test_store_for_refuses_a_task_of_ones_own(tmp_path, store_on):
         del registry._REGISTRY["mine/store_test"]
 
 
-def test_a_second_run_traces_nothing_and_repeats_the_first(tmp_path, store_on, monkeypatch):
+# the programs a JAX task's run stores: its initializations, its evaluation, and with overlap
+# (the CPU default at these sizes) the iteration's three programs, else the chunk's one
+STORED = {
+    True: ["evaluate", "init", "init_rollout", "rollout_and_prepare"]
+    + ["update_actors", "update_critics"],
+    False: ["chunks2", "evaluate", "init", "init_rollout"],
+}
+
+
+@pytest.mark.parametrize("overlap", [True, False], ids=["overlap", "one-program"])
+def test_a_second_run_traces_nothing_and_repeats_the_first(
+    tmp_path, store_on, monkeypatch, overlap
+):
     exported = count_exports(monkeypatch)
     values = dict(TINY, env="majority/2", total_steps=200, eval_episodes=2, progress=False)
     values["compile_cache"] = str(tmp_path / "cache")
+    values["overlap"] = overlap
     runs = [tmp_path / "first", tmp_path / "second", tmp_path / "without"]
     for out in runs:
         config = build(TrainConfig, dict(values, out=str(out)))
         train(config, Path(out), store_programs=out.name != "without")
-    assert sorted(exported) == ["chunks2", "evaluate", "init", "init_rollout"]
+    assert sorted(exported) == STORED[overlap]
     first, second, without = ((out / "metrics.csv").read_text() for out in runs)
     assert first == second == without
 
@@ -275,18 +288,17 @@ from lvmarl.runs import program_store
 from lvmarl.config.train import make_config
 from lvmarl.training.loop import train
 
-loaded = []
-compile_through_store = program_store.ProgramStore.compile
+stores = []
+make_store = program_store.ProgramStore.__init__
 
-def compile_and_note(self, name, fn, *args):
-    run = compile_through_store(self, name, fn, *args)
-    loaded.extend(self.loaded[len(loaded):])
-    return run
+def make_and_note(self, *args):
+    make_store(self, *args)
+    stores.append(self)
 
-program_store.ProgramStore.compile = compile_and_note
+program_store.ProgramStore.__init__ = make_and_note
 values = json.loads(sys.argv[1])
 train(make_config(values), Path(values["out"]), store_programs=True)
-print(json.dumps(sorted(loaded)))
+print(json.dumps(sorted(name for store in stores for name in store.loaded)))
 """
 
 
@@ -303,6 +315,6 @@ def test_a_second_process_loads_the_programs_and_repeats_the_numbers(tmp_path, s
     )
     folder = tmp_path / "cache" / program_store.FOLDER_NAME
     stored = sorted(path.stem.rpartition("-")[0] for path in folder.glob("*.bin"))
-    assert len(stored) == 4 and json.loads(done.stdout.splitlines()[-1]) == stored
+    assert len(stored) == len(STORED[True]) and json.loads(done.stdout.splitlines()[-1]) == stored
     second = (tmp_path / "second" / "metrics.csv").read_text()
     assert (first / "metrics.csv").read_text() == second

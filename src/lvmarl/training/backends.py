@@ -1,8 +1,10 @@
 """The two ways a chunk of iterations runs, behind one ``Backend`` protocol.
 
 ``JaxBackend``: a JAX task, where a chunk is one compiled program for all seeds (rollout and
-update, ``iterations`` times). ``HostBackend``: a host task, whose environments are stepped
-from Python (``rollout/host_rollout.py``) before each call of the same compiled update.
+update, ``iterations`` times), or, with ``overlap``, each iteration the rollout's program and
+then the actors' and the critics' at once (``overlap.py``). ``HostBackend``: a host task, whose
+environments are stepped from Python (``rollout/host_rollout.py``) before each call of the same
+compiled update (split the same way with ``overlap``).
 """
 
 from __future__ import annotations

@@ -2,8 +2,8 @@
 once; after each, the NaN guard, the evaluation, the ``metrics.csv`` rows and, when due, a
 checkpoint (docs/checkpoints.md).
 
-The pieces live beside it: the backends (``backends.py``: a JAX task's chunk is one compiled
-program, a host task's is stepped from Python into the same update), the NaN guard
+The pieces live beside it: the backends (``backends.py``: a JAX task's chunk is compiled
+programs, a host task's is stepped from Python into the same update), the NaN guard
 (``nan_guard.py``), the records kept across chunks (``bookkeeping.py``), and in ``runs/`` the
 run folder, resume, signals, checkpoints and ``summary.json``.
 """

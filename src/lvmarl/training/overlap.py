@@ -3,14 +3,16 @@
 Once ``Learner.prepare`` has made its inputs of a trajectory (values, advantages, each side's
 samples, keys and learning rates), the actors and the critics train on data of their own from
 parameters of their own: neither reads what the other writes. In one compiled program XLA's CPU
-backend runs their loops one after the other, and their matrix products are too small to keep
-a second core busy. ``OverlappedUpdate`` compiles them as two programs and calls the critics'
-from a worker thread while the actors' runs on the calling one (XLA runs a program without
-holding Python's lock), so an iteration costs the actors' time instead of both sides' on two
-cores. Each program computes what the same part computes inside ``Learner.update``: with MLP
-networks the numbers are the same bit for bit (tests/test_overlap.py). A recurrent network's
-GRU is compiled into different fused kernels when its parts are programs of their own, which
-round differently in float32's last bits.
+backend runs their loops one after the other, and small matrix products do not keep a second
+core busy. ``OverlappedUpdate`` compiles them as two programs and calls the critics' from a
+worker thread while the actors' runs on the calling one (XLA runs a program without holding
+Python's lock), so an iteration costs the slower side's time instead of both sides'. Larger
+products keep both cores busy already, and two such programs at once contend for them: there
+``overlap`` defaults to false (``config.train.OVERLAP_MAX_PRODUCT``). Each program computes
+what the same part computes inside ``Learner.update``: with MLP networks the numbers are the
+same bit for bit (tests/test_overlap.py). A recurrent network's GRU is compiled into different
+fused kernels when its parts are programs of their own, which round differently in float32's
+last bits.
 
 ``compile_overlapped`` compiles the program that makes the inputs (the rollout with
 ``prepare`` for a JAX task, ``prepare`` alone for a host task) and the two sides' programs at
