@@ -196,9 +196,10 @@ class JaxBackend:
 class HostBackend:
     """A host task: environments stepped from Python, then the compiled update (with
     ``overlap``, ``Learner.prepare``'s program, then the actors' and the critics' at once:
-    ``training/overlap.py``). Its
-    checkpointed state: the learner states, the action-sampling keys and (recurrent networks)
-    the hidden states, and the environments' complete states as the checkpoint's
+    ``training/overlap.py``).
+
+    Its checkpointed state: the learner states, the action-sampling keys and (recurrent
+    networks) the hidden states, and the environments' complete states as the checkpoint's
     ``environments`` item where they can be saved (``checkpoint_items``). The environments are
     created at ``iteration`` (reset seeds derived from the seed and the iteration); a resumed
     run then puts the saved states back (``resume_environments``)."""
