@@ -104,9 +104,10 @@ def test_a_run_is_the_same_with_and_without_overlap(tmp_path, env):
 
 
 def test_overlap_defaults_to_the_products_size_on_a_cpu():
-    """On a CPU the default overlaps where an update step's samples times its widest layer
-    are at most ``OVERLAP_MAX_PRODUCT`` (JaxMARL's IPPO settings), not at the paper's MPE
-    setting (4,000 samples of 128 units), and a given value is kept."""
+    """On a CPU the default overlaps MLP networks where an update step's samples times its
+    widest layer are at most ``OVERLAP_MAX_PRODUCT`` (JaxMARL's IPPO settings), not at the
+    paper's MPE setting (4,000 samples of 128 units) nor recurrent networks, and a given value
+    is kept."""
     from lvmarl.config.train import OVERLAP_MAX_PRODUCT
 
     assert jax.default_backend() == "cpu"
@@ -117,3 +118,6 @@ def test_overlap_defaults_to_the_products_size_on_a_cpu():
     assert 4000 * 128 > OVERLAP_MAX_PRODUCT and not make_config({}).overlap
     assert make_config({"overlap": True}).overlap
     assert not make_config({**peer, "overlap": False}).overlap
+    # not by default where it changes float32's last bits
+    assert not make_config({**peer, "recurrent": True, "chunk_length": 8}).overlap
+    assert make_config({**peer, "recurrent": True, "chunk_length": 8, "overlap": True}).overlap

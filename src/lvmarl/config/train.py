@@ -132,10 +132,10 @@ class TrainConfig:
         "train the critics on a second thread while the actors train (an iteration is then "
         "three compiled programs, its rollout's, its actors' and its critics', instead of one "
         "program for a chunk of iterations); the same numbers with MLP networks, recurrent "
-        "ones round differently in float32's last bits; default: true on a CPU when the "
-        "update's products are small (samples per minibatch times the widest layer at most "
-        f"{OVERLAP_MAX_PRODUCT:,}; larger ones keep both cores busy already), false otherwise "
-        "and on accelerators; stored as chosen",
+        "ones round differently in float32's last bits; default: true on a CPU for MLP "
+        "networks whose update's products are small (samples per minibatch times the widest "
+        f"layer at most {OVERLAP_MAX_PRODUCT:,}; larger ones keep both cores busy already), "
+        "false otherwise, for recurrent networks and on accelerators; stored as chosen",
     )
     env_workers: int = field(
         0,
@@ -176,7 +176,9 @@ class TrainConfig:
             if self.update_seed_batch is None:
                 object.__setattr__(self, "update_seed_batch", default_batch())
             if self.overlap is None:
-                object.__setattr__(self, "overlap", on_cpu() and self._small_products())
+                # never by default where it would change the numbers (recurrent networks)
+                overlap = on_cpu() and not self.recurrent and self._small_products()
+                object.__setattr__(self, "overlap", overlap)
         if self.share_actor is None and self.algo in ALGORITHMS:
             object.__setattr__(self, "share_actor", ALGORITHMS[self.algo].share_actor)
 

@@ -12,7 +12,7 @@ products keep both cores busy already, and two such programs at once contend for
 what the same part computes inside ``Learner.update``: with MLP networks the numbers are the
 same bit for bit (tests/test_overlap.py). A recurrent network's GRU is compiled into different
 fused kernels when its parts are programs of their own, which round differently in float32's
-last bits.
+last bits, so ``overlap`` is not its default.
 
 ``compile_overlapped`` compiles the program that makes the inputs (the rollout with
 ``prepare`` for a JAX task, ``prepare`` alone for a host task) and the two sides' programs at
