@@ -51,8 +51,6 @@ def _median_seconds(fn, args, repeats: int) -> float:
 
 def measure(variant: str, keys: dict, repeats: int) -> dict:
     """Each phase of ``variant``'s first iteration (fresh state), in milliseconds."""
-    from concurrent.futures import ThreadPoolExecutor
-
     import jax
 
     from lvmarl.config.engine import build
@@ -110,17 +108,17 @@ def measure(variant: str, keys: dict, repeats: int) -> dict:
     front = jax.jit(program.rollout_and_prepare_seeds).lower(states, rollout_states).compile()
     _, inputs = front(states, rollout_states)
     sides = [lower_side(learner, s, states, inputs).compile() for s in ("actors", "critics")]
-    with ThreadPoolExecutor(max_workers=1) as worker:
-        overlapped = OverlappedUpdate(*sides, worker)
-        timed = {
-            "sides_overlapped": (overlapped, (states, inputs)),
-            "iteration_overlapped": (
-                lambda s, r: overlapped(s, front(s, r)[1]),
-                (states, rollout_states),
-            ),
-        }
-        for name, (fn, args) in timed.items():
-            result[f"{name}_ms"] = round(1000 * _median_seconds(fn, args, repeats), 2)
+    overlapped = OverlappedUpdate(*sides)
+    timed = {
+        "sides_overlapped": (overlapped, (states, inputs)),
+        "iteration_overlapped": (
+            lambda s, r: overlapped(s, front(s, r)[1]),
+            (states, rollout_states),
+        ),
+    }
+    for name, (fn, args) in timed.items():
+        result[f"{name}_ms"] = round(1000 * _median_seconds(fn, args, repeats), 2)
+    overlapped.close()
     result["compile_seconds"] = compile_seconds
     result["env_steps_per_iteration"] = config.batch_size
     return result

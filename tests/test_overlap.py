@@ -3,8 +3,6 @@ numbers as the one-program update, and the same run either way."""
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
-
 import jax
 import numpy as np
 import pytest
@@ -62,8 +60,9 @@ def test_overlapped_update_computes_the_update(keys):
     inputs = jax.jit(learner.prepare_seeds)(states, trajectories)
     actors = lower_side(learner, "actors", states, inputs).compile()
     critics = lower_side(learner, "critics", states, inputs).compile()
-    with ThreadPoolExecutor(max_workers=1) as worker:
-        new_states, metrics = OverlappedUpdate(actors, critics, worker)(states, inputs)
+    update = OverlappedUpdate(actors, critics)
+    new_states, metrics = update(states, inputs)
+    update.close()
 
     assert jax.tree.structure(metrics) == jax.tree.structure(expected_metrics)
     if not keys.get("recurrent"):

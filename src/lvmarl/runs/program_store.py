@@ -314,10 +314,6 @@ class ProgramStore:
 
         return LoweredProgram(out_info, compile_flat)
 
-    def compile(self, name: str, fn: Callable, *args: Any) -> Callable:
-        """``lower(name, fn, *args)``, compiled."""
-        return self.lower(name, fn, *args).compile()
-
 
 class LoweredProgram(NamedTuple):
     """A program traced (or loaded) for given shapes and not yet compiled: ``out_info``, the

@@ -25,7 +25,7 @@ from lvmarl.rollout.jax_evaluation import JaxEvaluator, eval_outcome_metrics
 from lvmarl.runs.program_store import lower_program
 from lvmarl.training.learner import Learner
 from lvmarl.training.nan_guard import hold_stopped, seed_finite
-from lvmarl.training.overlap import compile_overlapped
+from lvmarl.training.overlap import OverlappedUpdate, compile_overlapped
 from lvmarl.training.program import TrainingProgram
 
 
@@ -105,7 +105,7 @@ class JaxBackend:
             lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype), shapes["learner"]
         )
         self._outcomes = learner.reports_outcomes
-        self._worker: ThreadPoolExecutor | None = None
+        self._update: OverlappedUpdate | None = None
 
         def make_states():
             self.states = learner.init_seeds(keys)
@@ -114,7 +114,6 @@ class JaxBackend:
             return evaluator.compile_evaluate(self.states, keys, outcomes=self._outcomes)
 
         if learner.config.overlap:
-            self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lvmarl-critics")
 
             def lower_front():
                 return lower_program(
@@ -126,7 +125,7 @@ class JaxBackend:
                 )
 
             compiled = compile_overlapped(
-                learner, lower_front, lambda out: out[1], learner_shapes, self._worker, make_states
+                learner, lower_front, lambda out: out[1], learner_shapes, make_states
             )
             self._front, self._update, self._evaluate = compiled
         else:
@@ -167,7 +166,7 @@ class JaxBackend:
         return seed_finite(self.states)
 
     def run(self, iterations: int) -> UpdateMetrics:
-        if self._worker is None:
+        if self._update is None:
             count = np.int32(iterations)
             self.states, self.rollouts, metrics = self._chunks(self.states, self.rollouts, count)
             # [S, chunk size, ...] -> the [S, iterations, ...] that ran
@@ -189,8 +188,8 @@ class JaxBackend:
         return mean_returns(results.returns)
 
     def close(self) -> None:
-        if self._worker is not None:
-            self._worker.shutdown()
+        if self._update is not None:
+            self._update.close()
 
 
 class HostBackend:
@@ -216,9 +215,8 @@ class HostBackend:
         self.evaluator = HostEvaluator(task, learner, seeds, config.eval_episodes, 0)
         self.rollout.warm_up(self.states.actor_params, self._critic_params())
         trajectories = self.rollout.trajectory_shapes()
-        self._worker: ThreadPoolExecutor | None = None
+        self._overlapped: OverlappedUpdate | None = None
         if config.overlap:
-            self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lvmarl-critics")
 
             def lower_prepare():
                 return lower_program(
@@ -226,8 +224,9 @@ class HostBackend:
                 )
 
             prepared, overlapped, _ = compile_overlapped(
-                learner, lower_prepare, lambda out: out, self.states, self._worker
+                learner, lower_prepare, lambda out: out, self.states
             )
+            self._overlapped = overlapped
             self.update = lambda states, trajectory: overlapped(
                 states, prepared(states, trajectory)
             )
@@ -293,8 +292,8 @@ class HostBackend:
     def close(self) -> None:
         self.rollout.close()
         self.evaluator.close()
-        if self._worker is not None:
-            self._worker.shutdown()
+        if self._overlapped is not None:
+            self._overlapped.close()
 
 
 def backend_class(task: Any) -> type[JaxBackend] | type[HostBackend]:

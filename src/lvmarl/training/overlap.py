@@ -42,17 +42,21 @@ class OverlappedUpdate:
     at once: ``(states [S, ...], inputs [S, ...]) -> (states, UpdateMetrics [S, ...])``.
 
     actors, critics: the compiled ``update_actors`` and ``update_critics`` of every seed
-    (``lower_side``); worker: the thread the critics' program is called from."""
+    (``lower_side``). The critics' program is called from a worker thread of its own, which
+    ``close`` stops."""
 
-    def __init__(self, actors: Callable, critics: Callable, worker: ThreadPoolExecutor):
+    def __init__(self, actors: Callable, critics: Callable):
         self._actors = actors
         self._critics = critics
-        self._worker = worker
+        self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lvmarl-critics")
 
     def __call__(self, states: LearnerState, inputs: UpdateInputs):
         critics = self._worker.submit(_finished, self._critics, states, inputs)
         actors = _finished(self._actors, states, inputs)
         return Learner.assemble(states, inputs, actors, critics.result())
+
+    def close(self) -> None:
+        self._worker.shutdown()
 
 
 def lower_side(
@@ -84,7 +88,6 @@ def compile_overlapped(
     lower_front: Callable[[], LoweredProgram],
     inputs: Callable[[Any], Any],
     states: Any,
-    worker: ThreadPoolExecutor,
     during: Callable[[], Any] = lambda: None,
 ) -> Overlapped:
     """Trace the program that makes the inputs (``lower_front()``, its outputs holding the
@@ -92,9 +95,8 @@ def compile_overlapped(
     compile it and the two sides' programs on worker threads too.
 
     inputs: picks the ``UpdateInputs`` shapes out of the traced program's ``out_info``;
-    states: the learner states' shapes [S, ...]; worker: the thread the update calls the
-    critics from. Tracing holds Python's lock and XLA's compiles do not, so the traces run
-    while the other threads compile."""
+    states: the learner states' shapes [S, ...]. Tracing holds Python's lock and XLA's compiles
+    do not, so the traces run while the other threads compile."""
     with ThreadPoolExecutor(max_workers=3, thread_name_prefix="lvmarl-compile") as pool:
         done = pool.submit(during)
         front = lower_front()
@@ -106,5 +108,5 @@ def compile_overlapped(
         compiled_front = pool.submit(front.compile)
         actors = pool.submit(side, "actors")
         critics = side("critics")
-        update = OverlappedUpdate(actors.result(), critics, worker)
+        update = OverlappedUpdate(actors.result(), critics)
         return Overlapped(compiled_front.result(), update, done.result())
