@@ -9,10 +9,14 @@ Each phase of one seed's iteration is compiled on its own and timed on the same 
 - ``update``: all of the update (values, GAE, actors, critics, metrics) as one program;
 - ``iteration``: rollout then update, as one program (what a chunk repeats with
   ``overlap=false``);
+- ``shuffles``: the epochs' sample orders of both sides, drawn from the state's key alone
+  (``Learner.draw_shuffles``, a program of its own with ``overlap=true``);
 - ``sides_overlapped``: the actors' and the critics' programs called at once from two threads
-  (``training/overlap.py``), from the inputs that ``Learner.prepare`` made;
-- ``iteration_overlapped``: the rollout with ``prepare`` as one program, then the two sides
-  at once (what ``lvmarl train`` runs on a CPU, ``overlap=true``).
+  (``training/overlap.py``), from the inputs that ``Learner.prepare`` made and the drawn
+  shuffles;
+- ``iteration_overlapped``: the shuffles drawn on a worker thread while the rollout with
+  ``prepare`` runs as one program, then the two sides at once (what ``lvmarl train`` runs on a
+  CPU, ``overlap=true``).
 
 A phase's time is the median of ``--repeats`` calls, each waited for. The phases compiled apart
 are not fused with their neighbours, so their sum can differ a little from ``iteration``.
@@ -30,6 +34,7 @@ import json
 import statistics
 import sys
 import time
+from concurrent.futures import Future
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -56,8 +61,9 @@ def measure(variant: str, keys: dict, repeats: int) -> dict:
     from lvmarl.config.engine import build
     from lvmarl.config.train import TrainConfig
     from lvmarl.envs import make
+    from lvmarl.runs.program_store import compile_together
     from lvmarl.training.learner import Learner
-    from lvmarl.training.overlap import OverlappedUpdate, lower_side
+    from lvmarl.training.overlap import OverlappedUpdate, side_lowerings
     from lvmarl.training.program import TrainingProgram
 
     values = {**LVMARL_KEYS, **VARIANTS[variant], **keys}
@@ -103,18 +109,32 @@ def measure(variant: str, keys: dict, repeats: int) -> dict:
         compile_seconds[name] = round(time.perf_counter() - start, 2)
         result[f"{name}_ms"] = round(1000 * _median_seconds(compiled, args, repeats), 2)
 
-    # the overlapped iteration, on states of one seed stacked as a run's [1, ...]
+    # the overlapped iteration, on states of one seed stacked as a run's [1, ...]: the shuffles
+    # alone, the two sides given them, and the iteration with the shuffles drawn beside the
+    # rollout (as JaxBackend runs it)
     states, rollout_states = jax.tree.map(lambda x: x[None], (state, rollout_state))
-    front = jax.jit(program.rollout_and_prepare_seeds).lower(states, rollout_states).compile()
+    lowerings = {
+        "front": lambda _: program.lower_rollout_and_prepare(states, rollout_states),
+        **side_lowerings(learner, lambda lowered: (states, lowered["front"].out_info[1])),
+    }
+    compiled = compile_together(lowerings)
+    front, overlapped = compiled["front"], OverlappedUpdate(compiled)
     _, inputs = front(states, rollout_states)
-    sides = [lower_side(learner, s, states, inputs).compile() for s in ("actors", "critics")]
-    overlapped = OverlappedUpdate(*sides)
+    shuffles = compiled["shuffles"](states)
+
+    def drawn(states):
+        future = Future()
+        future.set_result(shuffles)
+        return future
+
+    def iteration_overlapped(states, rollout_states):
+        future = overlapped.shuffle(states)
+        return overlapped(states, front(states, rollout_states)[1], future)
+
     timed = {
-        "sides_overlapped": (overlapped, (states, inputs)),
-        "iteration_overlapped": (
-            lambda s, r: overlapped(s, front(s, r)[1]),
-            (states, rollout_states),
-        ),
+        "shuffles": (compiled["shuffles"], (states,)),
+        "sides_overlapped": (lambda s, i: overlapped(s, i, drawn(s)), (states, inputs)),
+        "iteration_overlapped": (iteration_overlapped, (states, rollout_states)),
     }
     for name, (fn, args) in timed.items():
         result[f"{name}_ms"] = round(1000 * _median_seconds(fn, args, repeats), 2)

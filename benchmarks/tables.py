@@ -19,7 +19,7 @@ RESULTS = Path(__file__).parent / "results"
 DOCUMENT = Path(__file__).parents[1] / "docs" / "performance.md"
 PHASES = ("rollout", "advantages", "actors", "critics", "update", "iteration")
 # the overlapped iteration's phases (phases.py), where the measurement has them
-OVERLAPPED_PHASES = ("sides_overlapped", "iteration_overlapped")
+OVERLAPPED_PHASES = ("shuffles", "sides_overlapped", "iteration_overlapped")
 
 
 def _source(data: dict, name: str) -> str:

@@ -9,9 +9,10 @@ import pytest
 
 from lvmarl.config.train import make_config, make_task
 from lvmarl.rollout.acting import Acting
+from lvmarl.runs.program_store import compile_together, lower_program
 from lvmarl.training.learner import Learner
 from lvmarl.training.loop import train
-from lvmarl.training.overlap import OverlappedUpdate, lower_side
+from lvmarl.training.overlap import OverlappedUpdate, side_lowerings
 
 SMALL = dict(
     env="mpe/simple_spread",
@@ -34,19 +35,24 @@ def _leaves_equal(a, b) -> None:
     "keys",
     [
         # a critic and an actor per agent (the sequential scheme and a centralized critic: the
-        # runs below)
+        # runs below); one actor on the pooled samples; the shared actor's sequential scheme;
+        # CoPPO's joint minibatches
         {"algo": "ippo", "action_space": "discrete"},
+        {"algo": "mappo"},
+        pytest.param({"algo": "clip_happo", "share_actor": True}, marks=pytest.mark.slow),
+        pytest.param({"algo": "coppo"}, marks=pytest.mark.slow),
         pytest.param(
             {"algo": "mappo", "state": "FP", "recurrent": True, "chunk_length": 5},
             marks=pytest.mark.slow,
         ),
     ],
-    ids=["ippo", "mappo-FP-recurrent"],
+    ids=["ippo", "mappo", "clip_happo-shared", "coppo", "mappo-FP-recurrent"],
 )
 def test_overlapped_update_computes_the_update(keys):
-    """Two seeds' ``prepare`` then the two sides' programs called from two threads give the
-    states and metrics of ``update_seeds`` (one program): bit for bit with MLP networks, to
-    float32 rounding with recurrent ones."""
+    """Two seeds' ``prepare``, their shuffles drawn from the states alone, then the two sides'
+    programs called from two threads give the states and metrics of ``update_seeds`` (one
+    program, the shuffles drawn inside it): bit for bit with MLP networks, to float32 rounding
+    with recurrent ones."""
     config = make_config({**SMALL, **keys, "seeds": 2})
     learner = Learner(config, make_task(config))
     seed_keys = jax.random.split(jax.random.PRNGKey(7), 2)
@@ -57,11 +63,16 @@ def test_overlapped_update_computes_the_update(keys):
     )
     expected_states, expected_metrics = jax.jit(learner.update_seeds)(states, trajectories)
 
-    inputs = jax.jit(learner.prepare_seeds)(states, trajectories)
-    actors = lower_side(learner, "actors", states, inputs).compile()
-    critics = lower_side(learner, "critics", states, inputs).compile()
-    update = OverlappedUpdate(actors, critics)
-    new_states, metrics = update(states, inputs)
+    lowerings = {
+        "prepare": lambda _: lower_program(
+            None, "prepare", learner.prepare_seeds, states, trajectories
+        ),
+        **side_lowerings(learner, lambda lowered: (states, lowered["prepare"].out_info)),
+    }
+    programs = compile_together(lowerings)
+    update = OverlappedUpdate(programs)
+    shuffles = update.shuffle(states)
+    new_states, metrics = update(states, programs["prepare"](states, trajectories), shuffles)
     update.close()
 
     assert jax.tree.structure(metrics) == jax.tree.structure(expected_metrics)

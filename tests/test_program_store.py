@@ -126,9 +126,9 @@ def test_store_for_refuses_a_task_of_ones_own(tmp_path, store_on):
 
 
 # the programs a JAX task's run stores: its initializations, its evaluation, and with overlap
-# (the CPU default at these sizes) the iteration's three programs, else the chunk's one
+# (the CPU default at these sizes) the iteration's four programs, else the chunk's one
 STORED = {
-    True: ["evaluate", "init", "init_rollout", "rollout_and_prepare"]
+    True: ["evaluate", "init", "init_rollout", "rollout_and_prepare", "shuffles"]
     + ["update_actors", "update_critics"],
     False: ["chunks2", "evaluate", "init", "init_rollout"],
 }

@@ -16,7 +16,7 @@ import optax
 
 from lvmarl.algorithms import value_norm
 from lvmarl.algorithms.batching import map_leading
-from lvmarl.algorithms.minibatches import run_epochs
+from lvmarl.algorithms.minibatches import run_epochs, set_orders
 from lvmarl.algorithms.ppo import apply_updates
 
 
@@ -123,6 +123,14 @@ def make_critic_step(
     return CriticStep(optimizer.init, update, epochs, num_minibatches)
 
 
+def critic_orders(
+    step: CriticStep, key: jax.Array, critics: int, batch_size: int
+) -> jax.Array | None:
+    """The sample orders [C, epochs, B] that ``train_critics`` draws from ``key`` for C critics
+    of B samples each (``minibatches.set_orders``); None with one minibatch."""
+    return set_orders(key, critics, step.epochs, batch_size, step.num_minibatches)
+
+
 def train_critics(
     step: CriticStep,
     params: Any,
@@ -132,6 +140,7 @@ def train_critics(
     key: jax.Array,
     learning_rate: jax.Array,
     critic_batch: int = 0,
+    orders: jax.Array | None = None,
 ) -> tuple[Any, Any, value_norm.ValueNormState, jax.Array]:
     """Train each of C critics for ``step.epochs`` × ``step.num_minibatches`` steps on its own
     samples, the critics mapped over (``critic_batch`` side by side, as in
@@ -140,11 +149,13 @@ def train_critics(
     params, opt_state, norm: leading [C]; batch: inputs [C, B, D] (a recurrent critic's:
     ``Chunks`` of B chunks of L steps), old_values [C, B] (normalized units) and returns [C, B]
     (raw units; [C, B, L] with chunks).
+    orders: each critic's epochs' orders [C, epochs, B] (``critic_orders``), drawn from ``key``
+    if not given.
     Returns the new params, opt_state and norm, and the loss [] averaged over every step of
     every critic.
     """
 
-    def train_one(params, opt_state, norm, data, key):
+    def train_one(params, opt_state, norm, data, orders):
         def one_minibatch(carry, minibatch):
             params, opt_state, norm, loss = step.update(*carry, minibatch, learning_rate)
             return (params, opt_state, norm), loss
@@ -153,13 +164,15 @@ def train_critics(
             one_minibatch,
             (params, opt_state, norm),
             data,
-            key,
+            None,
             step.epochs,
             step.num_minibatches,
+            orders,
         )
         return params, opt_state, norm, losses.mean()
 
-    keys = jax.random.split(key, jax.tree.leaves(params)[0].shape[0])
-    args = (params, opt_state, norm, batch, keys)
+    if orders is None:
+        orders = critic_orders(step, key, *jax.tree.leaves(batch)[0].shape[:2])
+    args = (params, opt_state, norm, batch, orders)
     params, opt_state, norm, losses = map_leading(train_one, args, critic_batch)
     return params, opt_state, norm, losses.mean()

@@ -61,31 +61,60 @@ def permutation(key: jax.Array, n: int) -> jax.Array:
     return items
 
 
+def epoch_orders(
+    key: jax.Array | None, epochs: int, batch_size: int, num_minibatches: int
+) -> jax.Array | None:
+    """The samples' order in each of ``epochs`` epochs [epochs, B] (int32): the ``permutation``
+    of each key of ``jax.random.split(key, epochs)``. None with one minibatch: the order of
+    samples cannot matter, so the batch is used as it is (a gather costs more than the matmuls
+    on CPU). The orders depend on the key alone, so they can be drawn before the samples
+    exist, on another thread (``training/overlap.py``)."""
+    if num_minibatches == 1:
+        return None
+    return jax.lax.map(lambda k: permutation(k, batch_size), jax.random.split(key, epochs))
+
+
+def set_orders(
+    key: jax.Array | None, sets: int, epochs: int, batch_size: int, num_minibatches: int
+) -> jax.Array | None:
+    """``epoch_orders`` of each of ``sets`` sets of samples [sets, epochs, B] (an agent's, a
+    critic's), from the keys of ``jax.random.split(key, sets)``; None with one minibatch."""
+    if num_minibatches == 1:
+        return None
+    return jax.lax.map(
+        lambda k: epoch_orders(k, epochs, batch_size, num_minibatches),
+        jax.random.split(key, sets),
+    )
+
+
 def run_epochs(
     update: Callable[[Any, Any], tuple[Any, Any]],
     carry: Any,
     data: Any,
-    key: jax.Array,
+    key: jax.Array | None,
     epochs: int,
     num_minibatches: int,
+    orders: jax.Array | None = None,
 ) -> tuple[Any, Any]:
     """Apply ``update(carry, minibatch) -> (carry, metrics)`` over ``epochs`` passes.
 
     data: a pytree of arrays with a leading sample axis [B, ...]. Each epoch reshuffles the
-    samples into ``num_minibatches`` equal minibatches. With one minibatch the order of samples
-    cannot matter, so the batch is used as it is (a gather costs more than the matmuls on CPU).
-    Returns the final carry and the metrics stacked [epochs, num_minibatches, ...].
+    samples into ``num_minibatches`` equal minibatches, in the epoch's order of ``orders``
+    [epochs, B] (drawn from ``key`` by ``epoch_orders`` when not given). With one minibatch
+    the batch is used as it is. Returns the final carry and the metrics stacked
+    [epochs, num_minibatches, ...].
     """
     batch_size = jax.tree.leaves(data)[0].shape[0]
+    if orders is None:
+        orders = epoch_orders(key, epochs, batch_size, num_minibatches)
 
-    def one_epoch(carry, epoch_key):
-        if num_minibatches == 1:
+    def one_epoch(carry, order):
+        if order is None:
             minibatches = jax.tree.map(lambda x: x[None], data)
         else:
-            order = permutation(epoch_key, batch_size)
             minibatches = jax.tree.map(
                 lambda x: x[order].reshape((num_minibatches, -1) + x.shape[1:]), data
             )
         return jax.lax.scan(update, carry, minibatches)
 
-    return jax.lax.scan(one_epoch, carry, jax.random.split(key, epochs))
+    return jax.lax.scan(one_epoch, carry, orders, length=epochs)

@@ -31,7 +31,7 @@ import jax.numpy as jnp
 
 from lvmarl.algorithms.batching import map_leading
 from lvmarl.algorithms.metrics import UpdateMetrics, by_order, reduce_updates
-from lvmarl.algorithms.minibatches import permutation, run_epochs
+from lvmarl.algorithms.minibatches import epoch_orders, run_epochs, set_orders
 from lvmarl.algorithms.registry import AlgorithmSpec, WeightKind
 from lvmarl.algorithms.types import (
     ActorBatch,
@@ -44,10 +44,9 @@ from lvmarl.algorithms.weights import previous_agents_weight
 
 SchemeName = Literal["sequential", "interleaved", "simultaneous", "coordinated"]
 
-# (params, opt_state, data [N, B], order [N], key, learning_rate) -> (params, opt_state, metrics)
-ActorScheme = Callable[
-    [Any, Any, ActorBatch, jax.Array, jax.Array, jax.Array], tuple[Any, Any, UpdateMetrics]
-]
+# (params, opt_state, data [N, B], order [N], key, learning_rate, orders=None) ->
+# (params, opt_state, metrics); orders: the shuffles ``scheme_orders`` draws from the key
+ActorScheme = Callable[..., tuple[Any, Any, UpdateMetrics]]
 
 
 def scheme_for(spec: AlgorithmSpec) -> SchemeName:
@@ -73,6 +72,24 @@ def init_opt_state(spec: AlgorithmSpec, step: ActorStep, params: Any) -> Any:
     if scheme_for(spec) == "coordinated":
         return step.init(params)
     return jax.vmap(step.init)(params)
+
+
+def scheme_orders(
+    spec: AlgorithmSpec, step: ActorStep, key: jax.Array, num_agents: int, batch_size: int
+) -> jax.Array | None:
+    """The sample orders of every epoch that ``spec``'s scheme draws from ``key`` for data
+    [N, B, ...] (``minibatches.epoch_orders``): [N, epochs, B] for schemes that train each
+    agent on its own samples (sequential, simultaneous without sharing), [epochs, N·B] for a
+    shared actor's pooled samples (simultaneous), [epochs, B] for schemes that shuffle the
+    agents' samples together (interleaved, coordinated); None with one minibatch. A scheme
+    given these ``orders`` computes what it computes from ``key``."""
+    name = scheme_for(spec)
+    draws = (step.epochs, batch_size, step.num_minibatches)
+    if name == "sequential" or (name == "simultaneous" and not spec.share_actor):
+        return set_orders(key, num_agents, *draws)
+    if name == "simultaneous":
+        return epoch_orders(key, step.epochs, num_agents * batch_size, step.num_minibatches)
+    return epoch_orders(key, *draws)
 
 
 def make_actor_scheme(
@@ -109,7 +126,7 @@ def make_actor_scheme(
             normalize=normalize,
         )
 
-    def every_agent_at_once(params, opt_state, data, order, key, learning_rate):
+    def every_agent_at_once(params, opt_state, data, order, key, learning_rate, orders=None):
         del order  # no order: every agent moves at once
         if name == "simultaneous":
             return simultaneous_update(
@@ -122,9 +139,10 @@ def make_actor_scheme(
                 key,
                 learning_rate,
                 normalize=normalize,
+                orders=orders,
             )
         return coordinated_update(
-            step, params, opt_state, data, key, learning_rate, normalize=normalize
+            step, params, opt_state, data, key, learning_rate, normalize=normalize, orders=orders
         )
 
     return every_agent_at_once
@@ -154,12 +172,14 @@ def train_passes(
     opt_state: Any,
     batch: ActorBatch,
     weight: jax.Array,
-    key: jax.Array,
+    key: jax.Array | None,
     learning_rate: jax.Array,
+    orders: jax.Array | None = None,
 ) -> tuple[Any, Any, dict[str, jax.Array]]:
     """All of ``step``'s passes over one set of samples: ``step.epochs`` epochs of
     ``step.num_minibatches`` shuffled minibatches, one ``step.update`` each; metrics reduced
-    over the epoch×minibatch updates (``reduce_updates``). batch: [B, ...]; weight: [B]."""
+    over the epoch×minibatch updates (``reduce_updates``). batch: [B, ...]; weight: [B];
+    orders: the epochs' orders [epochs, B] (``run_epochs``), drawn from ``key`` if not given."""
 
     def one_minibatch(carry, minibatch):
         params, opt_state = carry
@@ -168,7 +188,13 @@ def train_passes(
         return (params, opt_state), metrics
 
     (params, opt_state), metrics = run_epochs(
-        one_minibatch, (params, opt_state), (batch, weight), key, step.epochs, step.num_minibatches
+        one_minibatch,
+        (params, opt_state),
+        (batch, weight),
+        key,
+        step.epochs,
+        step.num_minibatches,
+        orders,
     )
     return params, opt_state, reduce_updates(metrics)
 
@@ -195,20 +221,24 @@ def sequential_update(
     *,
     thresholds: Sequence[float] | jax.Array | None = None,
     normalize: bool = True,
+    orders: jax.Array | None = None,
 ) -> tuple[Any, Any, UpdateMetrics]:
     """Train the agents one after another in ``order``, each for all of its step's passes.
 
     params, opt_state: stacked on a leading agent axis [N, ...]. data: ActorBatch with leading
     [N, B] (raw advantages; each agent normalizes its own over its active samples, unless
     ``normalize`` is False: already normalized). order: [N] agent ids. thresholds: [N] c of
-    min(M, c) by position (default 1). Metrics: by position in the order, and by agent
-    (``by_order``).
+    min(M, c) by position (default 1). orders: each position's epochs' orders [N, epochs, B]
+    (``scheme_orders``), drawn from ``key`` if not given. Metrics: by position in the order,
+    and by agent (``by_order``).
     """
-    num_agents = data.advantage.shape[0]
+    num_agents, batch_size = data.advantage.shape[:2]
+    if orders is None:
+        orders = set_orders(key, order.shape[0], step.epochs, batch_size, step.num_minibatches)
 
     def update_position(carry, inputs):
         params, opt_state, factor = carry
-        agent, agent_key, threshold = inputs
+        agent, agent_orders, threshold = inputs
         batch = _take(data, agent)
         if normalize:
             batch = batch._replace(advantage=normalize_advantages(batch.advantage, batch.active))
@@ -219,8 +249,9 @@ def sequential_update(
             _take(opt_state, agent),
             batch,
             weight,
-            agent_key,
+            None,
             learning_rate,
+            agent_orders,
         )
         new_log_prob = apply(agent_params, batch.obs, batch.action_mask).log_prob(batch.actions)
         metrics.update(_factor_metrics(weight, factor, batch.active))
@@ -230,10 +261,9 @@ def sequential_update(
         opt_state = _put(opt_state, agent, agent_opt)
         return (params, opt_state, factor), metrics
 
-    keys = jax.random.split(key, order.shape[0])
     # one factor per sample: [B], or [B, L] for chunks of steps
     init = (params, opt_state, jnp.ones(data.advantage.shape[1:], jnp.float32))
-    inputs = (order, keys, _thresholds(thresholds, num_agents))
+    inputs = (order, orders, _thresholds(thresholds, num_agents))
     (params, opt_state, _), metrics = jax.lax.scan(update_position, init, inputs)
     return params, opt_state, by_order(metrics, order)
 
@@ -251,6 +281,7 @@ def interleaved_update(
     *,
     thresholds: Sequence[float] | jax.Array | None = None,
     normalize: bool = True,
+    orders: jax.Array | None = None,
 ) -> tuple[Any, Any, UpdateMetrics]:
     """The sequential update of one shared actor, agent cycles interleaved with the epochs
     (docs/algorithms.md, "The factor in the interleaved scheme").
@@ -267,9 +298,12 @@ def interleaved_update(
     agent unless ``normalize`` is False: already normalized). Metrics: by position and by agent
     (``by_order``), reduced over the epoch×minibatch updates (``reduce_updates``: the maxima
     stay maxima). With one epoch and one minibatch (the TRPO step) every agent gets one step on
-    all its samples, in order.
+    all its samples, in order. orders: the epochs' orders [epochs, B] (``scheme_orders``), drawn
+    from ``key`` if not given.
     """
     num_agents, batch_size = data.advantage.shape[:2]
+    if orders is None:
+        orders = epoch_orders(key, step.epochs, batch_size, step.num_minibatches)
     if normalize:
         data = data._replace(advantage=jax.vmap(normalize_advantages)(data.advantage, data.active))
     thresholds = _thresholds(thresholds, num_agents)
@@ -298,15 +332,16 @@ def interleaved_update(
         )
         return (params, opt_state), metrics
 
-    def one_epoch(carry, epoch_key):
-        if count == 1:
+    def one_epoch(carry, epoch_order):
+        if epoch_order is None:
             indices = jnp.arange(batch_size)[None]
         else:
-            indices = permutation(epoch_key, batch_size).reshape(count, -1)
+            indices = epoch_order.reshape(count, -1)
         return jax.lax.scan(one_minibatch, carry, indices)
 
+    carry = (_take(params, 0), _take(opt_state, 0))
     (shared_params, shared_opt), metrics = jax.lax.scan(
-        one_epoch, (_take(params, 0), _take(opt_state, 0)), jax.random.split(key, step.epochs)
+        one_epoch, carry, orders, length=step.epochs
     )
     # [epochs, minibatches, N, ...] -> [N, ...]
     metrics = reduce_updates(metrics)
@@ -325,6 +360,7 @@ def simultaneous_update(
     key: jax.Array,
     learning_rate: jax.Array,
     normalize: bool = True,
+    orders: jax.Array | None = None,
 ) -> tuple[Any, Any, UpdateMetrics]:
     """Every agent's step with weight 1 on the same rollout.
 
@@ -334,26 +370,28 @@ def simultaneous_update(
     active samples unless ``normalize`` is False (already normalized). Metrics: those of the
     step, filed as a sequential update in the order 0..N−1 (``by_order``: position k is agent k);
     a shared set's metrics are the pooled ones, repeated for every agent. No weight or factor
-    metrics: there is no previous agent.
+    metrics: there is no previous agent. orders: the epochs' orders (``scheme_orders``), drawn
+    from ``key`` if not given.
     """
-    num_agents = data.advantage.shape[0]
+    num_agents, batch_size = data.advantage.shape[:2]
     if normalize:
         data = data._replace(advantage=jax.vmap(normalize_advantages)(data.advantage, data.active))
     if shared:
         pooled = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), data)
         weight = jnp.ones_like(pooled.advantage)
         new_params, new_opt, metrics = train_passes(
-            step, _take(params, 0), _take(opt_state, 0), pooled, weight, key, learning_rate
+            step, _take(params, 0), _take(opt_state, 0), pooled, weight, key, learning_rate, orders
         )
         params = jax.tree.map(lambda x: x[None], new_params)
         opt_state = jax.tree.map(lambda x: x[None], new_opt)
         metrics = jax.tree.map(lambda m: jnp.broadcast_to(m, (num_agents,)), metrics)
     else:
         weight = jnp.ones_like(data.advantage)
-        keys = jax.random.split(key, num_agents)
+        if orders is None:
+            orders = set_orders(key, num_agents, step.epochs, batch_size, step.num_minibatches)
         params, opt_state, metrics = map_leading(
-            lambda p, o, d, w, k: train_passes(step, p, o, d, w, k, learning_rate),
-            (params, opt_state, data, weight, keys),
+            lambda p, o, d, w, orders: train_passes(step, p, o, d, w, None, learning_rate, orders),
+            (params, opt_state, data, weight, orders),
             agent_batch,
         )
     return params, opt_state, by_order(metrics, jnp.arange(num_agents))
@@ -367,6 +405,7 @@ def coordinated_update(
     key: jax.Array,
     learning_rate: jax.Array,
     normalize: bool = True,
+    orders: jax.Array | None = None,
 ) -> tuple[Any, Any, UpdateMetrics]:
     """CoPPO: ``step.epochs`` epochs of ``step.num_minibatches`` minibatches of *joint* samples
     (the same sample indices for every agent), one joint ``step.update`` of all parameter sets
@@ -375,7 +414,8 @@ def coordinated_update(
     params, opt_state: [P, ...] (1 shared or N); data: [N, B] (advantages normalized per agent
     unless ``normalize`` is False: already normalized). Metrics: all by agent (every agent
     moves at once: there are no update positions), reduced over the epoch×minibatch updates
-    (``reduce_updates``).
+    (``reduce_updates``). orders: the epochs' orders [epochs, B] (``scheme_orders``), drawn from
+    ``key`` if not given.
     """
     if normalize:
         data = data._replace(advantage=jax.vmap(normalize_advantages)(data.advantage, data.active))
@@ -390,6 +430,12 @@ def coordinated_update(
         return (params, opt_state), metrics
 
     (params, opt_state), metrics = run_epochs(
-        one_minibatch, (params, opt_state), samples_first, key, step.epochs, step.num_minibatches
+        one_minibatch,
+        (params, opt_state),
+        samples_first,
+        key,
+        step.epochs,
+        step.num_minibatches,
+        orders,
     )
     return params, opt_state, UpdateMetrics({}, {}, reduce_updates(metrics))

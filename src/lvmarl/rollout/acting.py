@@ -22,7 +22,7 @@ from lvmarl.rollout.jax_rollout import (
     recurrent_rollout,
     rollout,
 )
-from lvmarl.runs.program_store import compile_program
+from lvmarl.runs.program_store import LoweredProgram, lower_program
 
 
 def _environment_keys(key: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -94,9 +94,13 @@ class Acting:
 
     def init_rollout_seeds(self, keys: jax.Array) -> RolloutState:
         """The JAX environments of every seed key [S, 2]."""
+        return self.lower_init_rollout(keys).compile()(keys)
+
+    def lower_init_rollout(self, keys: jax.Array) -> LoweredProgram:
+        """``init_rollout_seeds``' program for keys [S, 2] of this shape, traced through the
+        program store and not yet compiled."""
         programs = self.learner.programs
-        reset = compile_program(programs, "init_rollout", jax.vmap(self.init_rollout), keys)
-        return reset(keys)
+        return lower_program(programs, "init_rollout", jax.vmap(self.init_rollout), keys)
 
     def rollout(self, state: Any, rollout_state: RolloutState) -> tuple[RolloutState, Transition]:
         """``rollout_len`` steps of a JAX task's ``E`` environments under the policies of

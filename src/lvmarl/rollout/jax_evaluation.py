@@ -10,7 +10,7 @@ import jax.numpy as jnp
 
 from lvmarl.algorithms.batching import map_leading
 from lvmarl.rollout.jax_rollout import Evaluation, evaluate_episodes, outcome_means
-from lvmarl.runs.program_store import compile_program
+from lvmarl.runs.program_store import LoweredProgram, lower_program
 
 
 class JaxEvaluator:
@@ -59,12 +59,19 @@ class JaxEvaluator:
     def compile_evaluate(self, states, keys, episodes=None, deterministic=True, outcomes=False):
         """``evaluate_seeds`` compiled for these shapes: (states, keys) -> returns [S, K] (an
         ``Evaluation`` with ``outcomes``)."""
+        return self.lower_evaluate(states, keys, episodes, deterministic, outcomes).compile()
+
+    def lower_evaluate(
+        self, states, keys, episodes=None, deterministic=True, outcomes=False
+    ) -> LoweredProgram:
+        """``compile_evaluate``'s program for states and keys of these shapes (arrays or
+        ``jax.ShapeDtypeStruct``), traced through the program store and not yet compiled."""
         name = f"evaluate-{episodes}-{deterministic}-{outcomes}"
 
         def evaluate(states, keys):
             return self.evaluate_seeds(states, keys, episodes, deterministic, outcomes)
 
-        return compile_program(self.learner.programs, name, evaluate, states, keys)
+        return lower_program(self.learner.programs, name, evaluate, states, keys)
 
 
 def eval_outcome_metrics(evaluation: Evaluation) -> dict[str, jax.Array]:

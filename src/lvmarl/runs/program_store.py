@@ -33,6 +33,7 @@ import json
 import os
 import tempfile
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -344,3 +345,25 @@ def lower_program(
 def compile_program(store: ProgramStore | None, name: str, fn: Callable, *args: Any) -> Callable:
     """``fn(*args)`` compiled ahead of time, through ``store`` when there is one."""
     return lower_program(store, name, fn, *args).compile()
+
+
+# A lowering of ``compile_together``: from the programs lowered before it, by name, one program.
+Lowering = Callable[[dict[str, LoweredProgram]], LoweredProgram]
+
+
+def compile_together(lowerings: dict[str, Lowering]) -> dict[str, Callable]:
+    """Every program of ``lowerings`` compiled, by name: each traced on this thread in turn
+    and handed to a worker thread to compile as soon as it is traced.
+
+    lowerings: name -> a function of the programs lowered before it (so that a program's
+    inputs can take the shapes of an earlier one's outputs) that lowers one program. Tracing
+    holds Python's lock and XLA's compiles do not, so the later traces run while the earlier
+    programs compile, and the compiles share the cores (one worker per core)."""
+    lowered: dict[str, LoweredProgram] = {}
+    workers = max(1, min(len(lowerings), os.cpu_count() or 1))
+    with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="lvmarl-compile") as pool:
+        compiling = {}
+        for name, lower in lowerings.items():
+            lowered[name] = lower(lowered)
+            compiling[name] = pool.submit(lowered[name].compile)
+        return {name: future.result() for name, future in compiling.items()}

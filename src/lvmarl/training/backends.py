@@ -10,7 +10,6 @@ compiled update (split the same way with ``overlap``).
 from __future__ import annotations
 
 import time
-from concurrent.futures import ThreadPoolExecutor
 from typing import Any, ClassVar, Protocol
 
 import jax
@@ -22,10 +21,10 @@ from lvmarl.envs.snapshot import EnvStateError
 from lvmarl.rollout.acting import Acting
 from lvmarl.rollout.host_rollout import HostEvaluator, HostRollout
 from lvmarl.rollout.jax_evaluation import JaxEvaluator, eval_outcome_metrics
-from lvmarl.runs.program_store import lower_program
+from lvmarl.runs.program_store import LoweredProgram, Lowering, compile_together
 from lvmarl.training.learner import Learner
 from lvmarl.training.nan_guard import hold_stopped, seed_finite
-from lvmarl.training.overlap import OverlappedUpdate, compile_overlapped
+from lvmarl.training.overlap import OverlappedUpdate, side_lowerings
 from lvmarl.training.program import TrainingProgram
 
 
@@ -94,50 +93,49 @@ class JaxBackend:
     format_version = 1  # a JAX task's checkpoint has not changed since version 1
 
     def __init__(self, learner: Learner, keys: jax.Array, chunk_sizes: list[int], eval_key):
-        # The programs need only the states' shapes, so they are traced and compiled while
-        # another thread makes the states and compiles the evaluation: XLA compiles without
-        # holding the GIL, and the programs share the cores.
+        # Every program is traced in turn and compiled while the next is traced; the states
+        # are made once their programs are compiled (``compile_together``).
         acting = Acting(learner)
         program = TrainingProgram(learner, acting)
-        shapes = self.state_shapes(learner, keys)
-        # the states are stacked on the host (``init_seeds``): no leaf stays weakly typed
-        learner_shapes = jax.tree.map(
-            lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype), shapes["learner"]
-        )
+        evaluator = JaxEvaluator(learner)
         self._outcomes = learner.reports_outcomes
         self._update: OverlappedUpdate | None = None
+        seeds = keys.shape[0]
 
-        def make_states():
-            self.states = learner.init_seeds(keys)
-            self.rollouts = acting.init_rollout_seeds(keys)
-            evaluator = JaxEvaluator(learner)
-            return evaluator.compile_evaluate(self.states, keys, outcomes=self._outcomes)
+        def learner_states(lowered: dict[str, LoweredProgram]) -> Any:
+            return learner.seed_shapes(lowered["init"].out_info, seeds)
 
+        def training(lowered: dict[str, LoweredProgram]) -> LoweredProgram:
+            states, rollouts = learner_states(lowered), lowered["init_rollout"].out_info
+            if learner.config.overlap:
+                return program.lower_rollout_and_prepare(states, rollouts)
+            # one program for every chunk: the last one may be shorter
+            return program.lower_chunks(states, rollouts, max(chunk_sizes))
+
+        lowerings: dict[str, Lowering] = {
+            "init": lambda _: learner.lower_init(),
+            "init_rollout": lambda _: acting.lower_init_rollout(keys),
+            "training": training,
+        }
         if learner.config.overlap:
-
-            def lower_front():
-                return lower_program(
-                    learner.programs,
-                    "rollout_and_prepare",
-                    program.rollout_and_prepare_seeds,
-                    learner_shapes,
-                    shapes["rollout"],
-                )
-
-            compiled = compile_overlapped(
-                learner, lower_front, lambda out: out[1], learner_shapes, make_states
+            # the sides' inputs are what the rollout-and-prepare program returns
+            lowerings |= side_lowerings(
+                learner, lambda lowered: (learner_states(lowered), lowered["training"].out_info[1])
             )
-            self._front, self._update, self._evaluate = compiled
+        lowerings["evaluate"] = lambda lowered: evaluator.lower_evaluate(
+            learner_states(lowered), keys, outcomes=self._outcomes
+        )
+        compiled = compile_together(lowerings)
+        self.states = learner.init_seeds(keys, compiled["init"])
+        self.rollouts = compiled["init_rollout"](keys)
+        self._evaluate = compiled["evaluate"]
+        if learner.config.overlap:
+            self._front = compiled["training"]
+            self._update = OverlappedUpdate(compiled)
         else:
-            with ThreadPoolExecutor(max_workers=1, thread_name_prefix="lvmarl-compile") as pool:
-                # one program for every chunk: the last one may be shorter
-                chunks = pool.submit(
-                    program.compile_chunks, learner_shapes, shapes["rollout"], max(chunk_sizes)
-                )
-                self._evaluate = make_states()
-                self._chunks = chunks.result()
+            self._chunks = compiled["training"]
         self._eval_key = eval_key
-        self._seeds = keys.shape[0]
+        self._seeds = seeds
         self.seconds: dict[str, float] = {}
         self.eval_extras: dict[str, np.ndarray] = {}
 
@@ -173,8 +171,9 @@ class JaxBackend:
             return jax.tree.map(lambda m: m[:, :iterations], jax.device_get(metrics))
         metrics = []
         for _ in range(iterations):
+            shuffles = self._update.shuffle(self.states)
             self.rollouts, inputs = self._front(self.states, self.rollouts)
-            self.states, iteration_metrics = self._update(self.states, inputs)
+            self.states, iteration_metrics = self._update(self.states, inputs, shuffles)
             metrics.append(iteration_metrics)
         return _stacked(jax.device_get(metrics))
 
@@ -217,19 +216,23 @@ class HostBackend:
         trajectories = self.rollout.trajectory_shapes()
         self._overlapped: OverlappedUpdate | None = None
         if config.overlap:
-
-            def lower_prepare():
-                return lower_program(
-                    learner.programs, "prepare", learner.prepare_seeds, self.states, trajectories
-                )
-
-            prepared, overlapped, _ = compile_overlapped(
-                learner, lower_prepare, lambda out: out, self.states
+            compiled = compile_together(
+                {
+                    "prepare": lambda _: learner.lower_prepare(self.states, trajectories),
+                    **side_lowerings(
+                        learner, lambda lowered: (self.states, lowered["prepare"].out_info)
+                    ),
+                }
             )
+            prepare = compiled["prepare"]
+            overlapped = OverlappedUpdate(compiled)
             self._overlapped = overlapped
-            self.update = lambda states, trajectory: overlapped(
-                states, prepared(states, trajectory)
-            )
+
+            def update(states, trajectory):
+                shuffles = overlapped.shuffle(states)
+                return overlapped(states, prepare(states, trajectory), shuffles)
+
+            self.update = update
         else:
             self.update = learner.compile_update(self.states, trajectories)
         self.seconds = {"update": 0.0}

@@ -25,17 +25,22 @@ import numpy as np
 
 from lvmarl.algorithms import value_norm
 from lvmarl.algorithms.batching import default_batch, map_leading
-from lvmarl.algorithms.critic import CriticBatch, make_critic_step, train_critics
+from lvmarl.algorithms.critic import CriticBatch, critic_orders, make_critic_step, train_critics
 from lvmarl.algorithms.gae import gae
 from lvmarl.algorithms.metrics import UpdateMetrics
 from lvmarl.algorithms.ppo import make_optimizer, make_ppo_step
-from lvmarl.algorithms.schemes import init_opt_state, make_actor_scheme
+from lvmarl.algorithms.schemes import init_opt_state, make_actor_scheme, scheme_orders
 from lvmarl.algorithms.types import ActorBatch, Chunks, normalize_advantages
 from lvmarl.config.train import TrainConfig
 from lvmarl.envs.base import Observation, Task, agent_states
 from lvmarl.networks.mlp import Actor, Critic
 from lvmarl.rollout.jax_rollout import Transition, outcome_means
-from lvmarl.runs.program_store import ProgramStore, compile_program
+from lvmarl.runs.program_store import (
+    LoweredProgram,
+    ProgramStore,
+    compile_program,
+    lower_program,
+)
 from lvmarl.training.samples import ChunkSamples, StepSamples, step_major
 from lvmarl.training.state import LearnerState
 
@@ -70,6 +75,30 @@ class UpdateInputs(NamedTuple):
     iteration: jax.Array
     env_steps: jax.Array
     scalars: dict[str, jax.Array]
+
+
+class IterationKeys(NamedTuple):
+    """The keys an iteration splits from the state's key: the state's next key, the update
+    order's, the actors' and the critics'."""
+
+    next: jax.Array
+    order: jax.Array
+    actors: jax.Array
+    critics: jax.Array
+
+
+def iteration_keys(key: jax.Array) -> IterationKeys:
+    """``IterationKeys`` of a state's key."""
+    return IterationKeys(*jax.random.split(key, 4))
+
+
+class Shuffles(NamedTuple):
+    """The orders in which the actors and the critics see their samples in each epoch
+    (``scheme_orders`` and ``critic_orders``; None with one minibatch), drawn from the state's
+    key alone (``Learner.draw_shuffles``)."""
+
+    actors: jax.Array | None
+    critics: jax.Array | None
 
 
 class ActorsUpdate(NamedTuple):
@@ -325,7 +354,12 @@ class Learner:
     def _init_program(self):
         if self.programs is None:
             return jax.jit(self._fresh_state)
-        return compile_program(self.programs, "init", self._fresh_state, jax.random.PRNGKey(0))
+        return self.lower_init().compile()
+
+    def lower_init(self) -> LoweredProgram:
+        """``init``'s program (key [2] -> one seed's ``LearnerState``), traced through the
+        program store and not yet compiled."""
+        return lower_program(self.programs, "init", self._fresh_state, jax.random.PRNGKey(0))
 
     def _fresh_state(self, key: jax.Array) -> LearnerState:
         key, key_actor, key_critic, _ = jax.random.split(key, 4)
@@ -467,9 +501,12 @@ class Learner:
             returns=pooled(items(returns)),
         )
 
-    def train_critics(self, state: LearnerState, batch: CriticBatch, key: jax.Array, lr):
+    def train_critics(
+        self, state: LearnerState, batch: CriticBatch, key: jax.Array, lr, orders=None
+    ):
         """The critics' epochs × minibatches on ``batch`` (``critic_batch``) from ``state``:
-        (critic params, optimizer state, ValueNorm state, loss []), ``train_critics``'s."""
+        (critic params, optimizer state, ValueNorm state, loss []), ``train_critics``'s (orders:
+        its ``orders``)."""
         return train_critics(
             self.critic_step,
             state.critic_params,
@@ -479,6 +516,7 @@ class Learner:
             key,
             lr,
             self.agent_batch,
+            orders,
         )
 
     def update(self, state: LearnerState, trajectory: Transition):
@@ -501,7 +539,7 @@ class Learner:
         batch, the iteration's keys and learning rates, and its scalars."""
         c = self.config
         tr = trajectory
-        key, key_order, key_actor, key_critic = jax.random.split(state.key, 4)
+        keys = iteration_keys(state.key)
         critic_outputs, values, advantages, returns = self.advantages(state, tr)
         agent_advantages = jnp.broadcast_to(advantages, values.shape[:-1] + (self.num_agents,))
         # EP: each agent normalizes its own advantages inside the scheme; FP: all agents'
@@ -512,7 +550,7 @@ class Learner:
         data = self._actor_data(tr, agent_advantages)
         order = jnp.arange(self.num_agents)
         if self.spec.update == "sequential" and not c.fixed_order:
-            order = jax.random.permutation(key_order, self.num_agents)
+            order = jax.random.permutation(keys.order, self.num_agents)
         done = (tr.terminated | tr.truncated).astype(jnp.float32)
         episodes = done.sum()
         scalars = dict(
@@ -525,28 +563,53 @@ class Learner:
         if self.reports_outcomes:
             scalars.update(outcome_means(tr.outcome, done))
         return UpdateInputs(
-            actors=ActorInputs(data, order, key_actor, actor_lr),
+            actors=ActorInputs(data, order, keys.actors, actor_lr),
             critics=CriticInputs(
-                self.critic_batch(tr, critic_outputs, returns), key_critic, critic_lr
+                self.critic_batch(tr, critic_outputs, returns), keys.critics, critic_lr
             ),
-            key=key,
+            key=keys.next,
             iteration=state.iteration + 1,
             env_steps=state.env_steps + tr.reward.size,
             scalars=scalars,
         )
 
-    def update_actors(self, state: LearnerState, inputs: UpdateInputs) -> ActorsUpdate:
-        """The actors' training by the algorithm's scheme, from ``prepare``'s inputs."""
+    def draw_shuffles(self, state: LearnerState, inputs: UpdateInputs) -> Shuffles:
+        """The ``Shuffles`` that ``update_actors`` and ``update_critics`` draw from the keys
+        ``prepare`` gives them, drawn from ``state.key`` alone: so before the rollout ends, on
+        another thread (``training/overlap.py``). inputs: ``prepare``'s, of which only the
+        shapes are read (``jax.ShapeDtypeStruct`` leaves will do)."""
+        keys = iteration_keys(state.key)
+        actor_samples = inputs.actors.data.advantage.shape[:2]
+        critic_samples = jax.tree.leaves(inputs.critics.batch)[0].shape[:2]
+        return Shuffles(
+            actors=scheme_orders(self.spec, self.actor_step, keys.actors, *actor_samples),
+            critics=critic_orders(self.critic_step, keys.critics, *critic_samples),
+        )
+
+    def update_actors(
+        self, state: LearnerState, inputs: UpdateInputs, orders: jax.Array | None = None
+    ) -> ActorsUpdate:
+        """The actors' training by the algorithm's scheme, from ``prepare``'s inputs; orders:
+        ``draw_shuffles``' ``actors`` (drawn here from the inputs' key if not given)."""
         a = inputs.actors
         params, opt_state, metrics = self.actor_scheme(
-            state.actor_params, state.actor_opt_state, a.data, a.order, a.key, a.learning_rate
+            state.actor_params,
+            state.actor_opt_state,
+            a.data,
+            a.order,
+            a.key,
+            a.learning_rate,
+            orders=orders,
         )
         return ActorsUpdate(params, opt_state, metrics)
 
-    def update_critics(self, state: LearnerState, inputs: UpdateInputs) -> CriticsUpdate:
-        """The critics' epochs × minibatches, from ``prepare``'s inputs."""
+    def update_critics(
+        self, state: LearnerState, inputs: UpdateInputs, orders: jax.Array | None = None
+    ) -> CriticsUpdate:
+        """The critics' epochs × minibatches, from ``prepare``'s inputs; orders:
+        ``draw_shuffles``' ``critics`` (drawn here from the inputs' key if not given)."""
         c = inputs.critics
-        return CriticsUpdate(*self.train_critics(state, c.batch, c.key, c.learning_rate))
+        return CriticsUpdate(*self.train_critics(state, c.batch, c.key, c.learning_rate, orders))
 
     @staticmethod
     def assemble(
@@ -579,17 +642,30 @@ class Learner:
         """``prepare`` for every seed: states [S, ...], trajectories [S, T, E, ...]."""
         return map_leading(self.prepare, (states, trajectories), self.update_seed_batch)
 
+    def lower_prepare(self, states: LearnerState, trajectories: Transition) -> LoweredProgram:
+        """``prepare_seeds``' program for states and trajectories of these shapes (host tasks),
+        traced through the program store and not yet compiled."""
+        return lower_program(self.programs, "prepare", self.prepare_seeds, states, trajectories)
+
+    @staticmethod
+    def seed_shapes(state: Any, seeds: int) -> Any:
+        """The shapes of ``init_seeds``' states [S, ...] from one seed's state (or its shapes):
+        stacked on the host, no leaf is weakly typed."""
+        return jax.tree.map(lambda s: jax.ShapeDtypeStruct((seeds,) + s.shape, s.dtype), state)
+
     def compile_update(self, states: LearnerState, trajectories: Transition):
         """Compile ``update_seeds`` for trajectories of the given shapes (host tasks); the input
         states stay valid, as in ``compile_chunk``."""
         return compile_program(self.programs, "update", self.update_seeds, states, trajectories)
 
-    def init_seeds(self, keys: jax.Array) -> LearnerState:
-        """Fresh learner states for every seed key [S, 2].
+    def init_seeds(self, keys: jax.Array, init: Any = None) -> LearnerState:
+        """Fresh learner states for every seed key [S, 2]; init: ``lower_init``'s program,
+        compiled (``init`` by default).
 
         Seeds are initialised one by one and stacked: a compiled, vmapped initialisation (its
         batched QR decompositions for the orthogonal init) hangs on XLA's CPU backend.
         """
+        init = self.init if init is None else init
         # stacked on the host: an eager jnp.stack would compile one program per leaf shape
-        states = [jax.device_get(self.init(key)) for key in keys]
+        states = [jax.device_get(init(key)) for key in keys]
         return jax.device_put(jax.tree.map(lambda *xs: np.stack(xs), *states))

@@ -10,7 +10,7 @@ from jax.extend.core import jaxpr_as_fun
 from lvmarl.algorithms.batching import map_leading
 from lvmarl.rollout.acting import Acting
 from lvmarl.rollout.jax_rollout import RolloutState
-from lvmarl.runs.program_store import compile_program
+from lvmarl.runs.program_store import LoweredProgram, compile_program, lower_program
 from lvmarl.training.learner import Learner
 from lvmarl.training.state import LearnerState
 
@@ -108,10 +108,29 @@ class TrainingProgram:
         rollout_states, count) -> ``run_chunk`` with that ``count`` (an int32 array), metrics
         [S, iterations, ...] of which the first ``count`` iterations are real. A run whose
         last chunk is shorter compiles once instead of twice."""
+        return self.lower_chunks(states, rollout_states, iterations).compile()
+
+    def lower_chunks(
+        self, states: LearnerState, rollout_states: RolloutState, iterations: int
+    ) -> LoweredProgram:
+        """``compile_chunks``' program, traced through the program store and not yet
+        compiled."""
 
         def chunk(states, rollout_states, count):
             return self.run_chunk(states, rollout_states, iterations, count)
 
         count = jnp.asarray(iterations, jnp.int32)
         name = f"chunks{iterations}"
-        return compile_program(self.learner.programs, name, chunk, states, rollout_states, count)
+        return lower_program(self.learner.programs, name, chunk, states, rollout_states, count)
+
+    def lower_rollout_and_prepare(
+        self, states: LearnerState, rollout_states: RolloutState
+    ) -> LoweredProgram:
+        """``rollout_and_prepare_seeds``' program, traced through the program store and not
+        yet compiled: its outputs' shapes (``out_info[1]``, the seeds' ``UpdateInputs``) are
+        the two sides' inputs (``training/overlap.py``)."""
+        programs = self.learner.programs
+        rollout_and_prepare = self.rollout_and_prepare_seeds
+        return lower_program(
+            programs, "rollout_and_prepare", rollout_and_prepare, states, rollout_states
+        )
