@@ -13,11 +13,13 @@ agents. Each scheme owns the loops over epochs × minibatches × agents.
   agent's weight formed from the other agents' current ratios inside the step.
 
 ``scheme_for`` names the scheme of an ``AlgorithmSpec`` (or refuses one none implements),
-``make_actor_scheme`` binds it into one function of the iteration's data and ``init_opt_state``
-makes the optimizer state its steps start from. Every scheme reports
-``UpdateMetrics`` (``lvmarl.algorithms.metrics``): the schemes with an update order (sequential,
-interleaved, and simultaneous in the order 0..N−1) by position and by agent, CoPPO's by agent
-only; the simultaneous schemes have no previous agents' weight, so no weight or factor metrics.
+``make_actor_scheme`` binds it into one function of the iteration's data, ``scheme_orders`` draws
+the epochs' sample orders it would draw from its key (so that they can be drawn ahead and given
+as ``orders``) and ``init_opt_state`` makes the optimizer state its steps start from. Every
+scheme reports ``UpdateMetrics`` (``lvmarl.algorithms.metrics``): the schemes with an update
+order (sequential, interleaved, and simultaneous in the order 0..N−1) by position and by agent,
+CoPPO's by agent only; the simultaneous schemes have no previous agents' weight, so no weight or
+factor metrics.
 """
 
 from __future__ import annotations
