@@ -9,7 +9,7 @@ import pytest
 
 from lvmarl.config.train import make_config, make_task
 from lvmarl.rollout.acting import Acting
-from lvmarl.runs.program_store import compile_together, lower_program
+from lvmarl.runs.program_store import compile_together
 from lvmarl.training.learner import Learner
 from lvmarl.training.loop import train
 from lvmarl.training.overlap import OverlappedUpdate, side_lowerings
@@ -64,9 +64,7 @@ def test_overlapped_update_computes_the_update(keys):
     expected_states, expected_metrics = jax.jit(learner.update_seeds)(states, trajectories)
 
     lowerings = {
-        "prepare": lambda _: lower_program(
-            None, "prepare", learner.prepare_seeds, states, trajectories
-        ),
+        "prepare": lambda _: learner.lower_prepare(states, trajectories),
         **side_lowerings(learner, lambda lowered: (states, lowered["prepare"].out_info)),
     }
     programs = compile_together(lowerings)
